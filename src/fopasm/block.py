@@ -1,0 +1,124 @@
+"""FoP-ASM: the FoP marker, the shared manifold subspace and the subspace regularization as one block.
+
+LFX paper, Sec. III-D. The defaults reproduce the paper's overhead: for MiT-B2's stages
+(64/128/320/512 channels) the block has 3.5K/11.1K/66.1K/167K parameters (0.248M in all) and the four
+stages at 480x640 with 4 auxiliary views cost about 1.03 G multiply-accumulates.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from .functional import check_views
+from .marker import FoPMarker
+from .subspace import ManifoldSubspace, SubspaceRegularization
+
+__all__ = ["FoPASM", "FoPASMOutput"]
+
+
+class FoPASMOutput(NamedTuple):
+    """The modulated views and the stage's regularization loss (a NamedTuple, so it traces)."""
+
+    center: Tensor  #: (b, c, h, w)
+    aux: Tensor  #: (b, a, c, h, w)
+    reg_loss: Tensor  #: 0-dim, lambda * L_reg of this stage (0 when regularization is off)
+
+
+class FoPASM(nn.Module):
+    """Field-of-Parallax Angular Subspace Modeling for one backbone stage.
+
+    Every ablation of the paper is an option:
+
+    ==========================  =====================================================================
+    option                      paper
+    ==========================  =====================================================================
+    ``marker=False``            core components, Exp.1 ("FoP Marker" x): the auxiliary features
+                                themselves enter the subspace as r_s (no Phi, no W_q/W_down/W_up)
+    ``manifold=False``          core components, "Mani." x (also turns the regularization off)
+    ``regularization=False``    core components, "S.Reg." x; ``reg_weight`` is lambda
+    ``merge="cat"``             marker ablation Exp.1 (Concat(A_s, P_s), the equation as printed)
+    ``mean_pool=False``         marker ablation Exp.2 ("Ch.P" x)
+    ``lse_pool=False``          marker ablation Exp.3 ("So.P" x)
+    ``marker_lowpass``          the optional low-pass on D_s (odd kernel, 0 = off)
+    ``residual_lowpass``        k_r, the optional AvgPool on the subspace residual (0 = off)
+    ``tau``, ``drop``           the log-sum-exp temperature (0.07) and the dropout on r^S (0.1)
+    ``gamma_init``              gamma's initial value (0: a fresh block is exactly the identity)
+    ``embed_dim``, ``hidden_dim``, ``rank``   d = 16, W_down width C/4, k = max(C/16, 8)
+    ==========================  =====================================================================
+
+    Which stages carry a block (the stage-wise ablation) and the number of views (the auxiliary-view
+    ablation) are chosen by whoever places the blocks: the same block serves any number of views.
+
+    Args:
+        channels: feature channels ``c`` of the stage.
+
+    Shapes:
+        center ``(b, c, h, w)`` and aux ``(b, a, c, h, w)``, ``a >= 0`` (``aux=None`` means ``a = 0``),
+        to a :class:`FoPASMOutput` of the same shapes.
+
+    Example:
+        >>> block = FoPASM(64)
+        >>> out = block(torch.randn(2, 64, 16, 16), torch.randn(2, 4, 64, 16, 16))
+        >>> out.center.shape, out.aux.shape, out.reg_loss.shape
+        (torch.Size([2, 64, 16, 16]), torch.Size([2, 4, 64, 16, 16]), torch.Size([]))
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        *,
+        embed_dim: int = 16,
+        hidden_dim: int | None = None,
+        rank: int | None = None,
+        tau: float = 0.07,
+        merge: str = "add",
+        mean_pool: bool = True,
+        lse_pool: bool = True,
+        marker: bool = True,
+        manifold: bool = True,
+        regularization: bool = True,
+        reg_weight: float = 1.0,
+        marker_lowpass: int = 0,
+        residual_lowpass: int = 0,
+        drop: float = 0.1,
+        gamma_init: float = 0.0,
+        act_layer: type[nn.Module] = nn.GELU,
+        bias: bool = True,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        factory = {"device": device, "dtype": dtype}
+        self.channels = channels
+        self.marker = (
+            FoPMarker(channels, embed_dim=embed_dim, hidden_dim=hidden_dim, tau=tau, merge=merge,
+                      mean_pool=mean_pool, lse_pool=lse_pool, lowpass=marker_lowpass, act_layer=act_layer,
+                      bias=bias, **factory)
+            if marker else None
+        )
+        self.subspace = ManifoldSubspace(channels, rank=rank, drop=drop, lowpass=residual_lowpass,
+                                         gamma_init=gamma_init, project=manifold, bias=bias, **factory)
+        self.reg = SubspaceRegularization(reg_weight) if (regularization and manifold) else None
+
+    @property
+    def gamma(self) -> Tensor:
+        """The learnable residual scale gamma of the block."""
+        return self.subspace.gamma
+
+    def forward(self, center: Tensor, aux: Tensor | None = None) -> FoPASMOutput:
+        if aux is None:
+            aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
+        check_views(center, aux, self.channels)
+        residuals = aux if self.marker is None else self.marker(center, aux)
+        out = self.subspace(center, aux, residuals)
+        if self.reg is None:
+            reg_loss = center.new_zeros((), dtype=torch.float32)
+        else:
+            reg_loss = self.reg(out.r_star, out.r_proj)
+        return FoPASMOutput(out.center, out.aux, reg_loss)
+
+    def extra_repr(self) -> str:
+        return f"channels={self.channels}, marker={self.marker is not None}, regularization={self.reg is not None}"

@@ -1,0 +1,108 @@
+"""FoP marker: per-view angular markers and the conditional angular residual (LFX, Sec. III-D (1)).
+
+For every auxiliary view s = 2..S, with weights shared across views:
+
+    D_s = X_s - X_c                                  view difference (optionally low-passed)
+    A_s = mean_c D_s,  P_s = tau * logsumexp_c(D_s / tau)
+    Phi_s = A_s + P_s  (merge="add")  or  Concat(A_s, P_s)  (merge="cat")
+    Z_s = W_q(Phi_s)                                 1x1 conv to embed_dim channels
+    r_s = W_up(act(W_down([Z_s, X_s])))             the angular residual, (c, h, w)
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._errors import FoPASMError
+from .functional import angular_marker, check_kernel, check_views
+
+__all__ = ["FoPMarker"]
+
+
+class FoPMarker(nn.Module):
+    """Angular markers of the auxiliary views and their conditional residuals.
+
+    Views are folded into the batch, so one call serves any number of auxiliary views ``a >= 0``.
+
+    Args:
+        channels: feature channels ``c`` of the stage.
+        embed_dim: ``d``, channels of ``Z_s = W_q(Phi_s)``.
+        hidden_dim: hidden width of ``W_down``/``W_up``; default ``channels // 4`` (at least 1).
+        tau: log-sum-exp temperature (0.07 in the paper).
+        merge: ``"add"`` (``Phi = A + P``, LFX row of the marker ablation table) or ``"cat"`` (Exp.1).
+        mean_pool: use the channel mean ``A_s`` ("Ch.P"; off = marker ablation Exp.2).
+        lse_pool: use the log-sum-exp ``P_s`` ("So.P"; off = marker ablation Exp.3).
+        lowpass: odd kernel of the average-pool low-pass on ``D_s``; 0 = off.
+        act_layer: the activation sigma between ``W_down`` and ``W_up``.
+        bias: biases on the 1x1 convolutions.
+
+    Shapes:
+        center: ``(b, c, h, w)``; aux: ``(b, a, c, h, w)`` -> residuals ``(b, a, c, h, w)``.
+
+    Example:
+        >>> marker = FoPMarker(32)
+        >>> marker(torch.randn(2, 32, 8, 8), torch.randn(2, 4, 32, 8, 8)).shape
+        torch.Size([2, 4, 32, 8, 8])
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        *,
+        embed_dim: int = 16,
+        hidden_dim: int | None = None,
+        tau: float = 0.07,
+        merge: str = "add",
+        mean_pool: bool = True,
+        lse_pool: bool = True,
+        lowpass: int = 0,
+        act_layer: type[nn.Module] = nn.GELU,
+        bias: bool = True,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        for name, value in (("channels", channels), ("embed_dim", embed_dim)):
+            if not isinstance(value, int) or value < 1:
+                raise FoPASMError(f"{name} must be a positive int, got {name}={value!r}")
+        hidden_dim = max(channels // 4, 1) if hidden_dim is None else hidden_dim
+        if not isinstance(hidden_dim, int) or hidden_dim < 1:
+            raise FoPASMError(f"hidden_dim must be a positive int, got hidden_dim={hidden_dim!r}")
+        if not tau > 0:
+            raise FoPASMError(f"tau must be > 0, got tau={tau!r}")
+        if merge not in ("add", "cat"):
+            raise FoPASMError(f"merge must be 'add' or 'cat', got merge={merge!r}")
+        if not (mean_pool or lse_pool):
+            raise FoPASMError("the marker needs a pooling: mean_pool and lse_pool cannot both be False")
+        check_kernel(lowpass, "lowpass")
+        self.channels, self.embed_dim, self.hidden_dim = channels, embed_dim, hidden_dim
+        self.tau, self.merge, self.mean_pool, self.lse_pool, self.lowpass = tau, merge, mean_pool, lse_pool, lowpass
+        marker_channels = 2 if (merge == "cat" and mean_pool and lse_pool) else 1
+        factory = {"device": device, "dtype": dtype}
+        self.proj = nn.Conv2d(marker_channels, embed_dim, 1, bias=bias, **factory)  # W_q
+        self.down = nn.Conv2d(embed_dim + channels, hidden_dim, 1, bias=bias, **factory)  # W_down on [Z, X]
+        self.act = act_layer()
+        self.up = nn.Conv2d(hidden_dim, channels, 1, bias=bias, **factory)  # W_up
+
+    def angular_marker(self, center: Tensor, aux: Tensor) -> Tensor:
+        """Phi_s for every auxiliary view: ``(b, a, 1 or 2, h, w)`` (what the paper's Fig. 2 shows)."""
+        return angular_marker(center, aux, tau=self.tau, merge=self.merge, lowpass_kernel=self.lowpass,
+                              mean_pool=self.mean_pool, lse_pool=self.lse_pool)
+
+    def forward(self, center: Tensor, aux: Tensor) -> Tensor:
+        check_views(center, aux, self.channels)
+        b, a = aux.shape[:2]
+        phi = self.angular_marker(center, aux).flatten(0, 1)
+        x = aux.flatten(0, 1)
+        z = self.proj(phi)
+        # W_down([Z, X]) split by input channels: the same map, without materialising the concatenation.
+        w, d = self.down.weight, self.embed_dim
+        h = F.conv2d(z, w[:, :d], self.down.bias) + F.conv2d(x, w[:, d:])
+        return self.up(self.act(h)).unflatten(0, (b, a))
+
+    def extra_repr(self) -> str:
+        return (f"channels={self.channels}, embed_dim={self.embed_dim}, hidden_dim={self.hidden_dim}, "
+                f"tau={self.tau}, merge={self.merge!r}, mean_pool={self.mean_pool}, lse_pool={self.lse_pool}, "
+                f"lowpass={self.lowpass}")

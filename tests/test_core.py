@@ -1,0 +1,321 @@
+"""Properties of the FoP-ASM core against the paper's equations (LFX, Sec. III-D)."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import assume, given
+from hypothesis import strategies as st
+
+import fopasm
+from fopasm import FoPASM, FoPASMError, FoPMarker, ManifoldSubspace, SubspaceRegularization
+from fopasm.functional import angular_marker, subspace_loss
+
+
+def randn(seed, *shape, dtype=torch.float64):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+def randomize(block, seed=0):
+    """Give every parameter, gamma included, a non-trivial value."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in block.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
+    return block
+
+
+shapes = st.tuples(st.integers(1, 3), st.integers(0, 4), st.integers(1, 12), st.integers(1, 7), st.integers(1, 7))
+
+
+def naive_block(block, center, aux):
+    """FoP-ASM written from the equations, one view at a time, with explicit concatenations."""
+    tau, mk, sub = block.marker.tau, block.marker, block.subspace
+    views = [center] + [aux[:, s] for s in range(aux.shape[1])]
+    r_star = [center]
+    for x in views[1:]:
+        d = x - center
+        a_s = d.sum(1, keepdim=True) / d.shape[1]
+        p_s = tau * torch.log(torch.exp(d / tau).sum(1, keepdim=True))
+        phi = a_s + p_s if mk.merge == "add" else torch.cat([a_s, p_s], 1)
+        z = F.conv2d(phi, mk.proj.weight, mk.proj.bias)
+        h = F.gelu(F.conv2d(torch.cat([z, x], 1), mk.down.weight, mk.down.bias))
+        r_star.append(F.conv2d(h, mk.up.weight, mk.up.bias))
+    out, loss = [], 0.0
+    for x, r in zip(views, r_star):
+        r_s = F.conv2d(F.conv2d(r, sub.down.weight, sub.down.bias), sub.up.weight, sub.up.bias)
+        out.append(x + sub.gamma * r_s)
+        loss = loss + ((r - r_s) ** 2).sum()
+    n = len(views) * center[0].numel() * center.shape[0]
+    aux_out = torch.stack(out[1:], 1) if len(out) > 1 else aux
+    return out[0], aux_out, loss / n
+
+
+@given(shapes, st.integers(0, 2**16))
+def test_output_shapes_equal_input_shapes(shape, seed):
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, dtype=torch.float64), seed)
+    out = block(randn(seed, b, c, h, w), randn(seed + 1, b, a, c, h, w))
+    assert out.center.shape == (b, c, h, w) and out.aux.shape == (b, a, c, h, w) and out.reg_loss.shape == ()
+
+
+@given(shapes, st.integers(0, 2**16))
+def test_gamma_zero_is_exact_identity(shape, seed):
+    b, a, c, h, w = shape
+    block = FoPASM(c).train()  # dropout on: still exact, since gamma multiplies the whole residual
+    center, aux = randn(seed, b, c, h, w, dtype=torch.float32), randn(seed + 1, b, a, c, h, w, dtype=torch.float32)
+    out = block(center, aux)
+    assert torch.equal(out.center, center) and torch.equal(out.aux, aux)
+
+
+@given(shapes, st.integers(0, 2**16), st.sampled_from(["add", "cat"]))
+def test_matches_naive_per_view_reference(shape, seed, merge):
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, merge=merge, dtype=torch.float64), seed).eval()
+    center, aux = randn(seed, b, c, h, w), randn(seed + 1, b, a, c, h, w)
+    out = block(center, aux)
+    ref_c, ref_a, ref_loss = naive_block(block, center, aux)
+    torch.testing.assert_close(out.center, ref_c)
+    torch.testing.assert_close(out.aux, ref_a)
+    torch.testing.assert_close(out.reg_loss, ref_loss)
+
+
+@given(shapes, st.integers(0, 2**16))
+def test_permuting_aux_views_permutes_outputs(shape, seed):
+    b, a, c, h, w = shape
+    assume(a >= 2)
+    block = randomize(FoPASM(c, dtype=torch.float64), seed).eval()
+    center, aux = randn(seed, b, c, h, w), randn(seed + 1, b, a, c, h, w)
+    perm = torch.randperm(a, generator=torch.Generator().manual_seed(seed))
+    out, out_p = block(center, aux), block(center, aux[:, perm])
+    torch.testing.assert_close(out_p.aux, out.aux[:, perm])
+    torch.testing.assert_close(out_p.center, out.center)
+
+
+@given(shapes, st.integers(0, 2**16), st.integers(1, 3))
+def test_views_at_once_equal_views_in_groups(shape, seed, group):
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, dtype=torch.float64), seed).eval()
+    center, aux = randn(seed, b, c, h, w), randn(seed + 1, b, a, c, h, w)
+    whole = block(center, aux)
+    parts = [block(center, aux[:, i:i + group]) for i in range(0, a, group)]
+    if parts:
+        torch.testing.assert_close(torch.cat([p.aux for p in parts], 1), whole.aux)
+    torch.testing.assert_close(block(center, aux[:, :0]).center, whole.center)
+
+
+@given(st.integers(1, 3), st.integers(1, 16), st.integers(1, 5), st.integers(0, 2**16))
+def test_identical_views_give_zero_mean_and_tau_log_c(b, c, hw, seed):
+    center = randn(seed, b, c, hw, hw)
+    aux = center.unsqueeze(1).expand(b, 3, c, hw, hw)
+    phi = angular_marker(center, aux, merge="cat", tau=0.07)
+    torch.testing.assert_close(phi[:, :, 0], torch.zeros_like(phi[:, :, 0]))
+    torch.testing.assert_close(phi[:, :, 1], torch.full_like(phi[:, :, 1], 0.07 * math.log(c)))
+
+
+@given(shapes, st.integers(0, 2**16), st.floats(0.01, 2.0))
+def test_lse_pool_bounds(shape, seed, tau):
+    b, a, c, h, w = shape
+    center, aux = randn(seed, b, c, h, w) * 5, randn(seed + 1, b, a, c, h, w) * 5
+    phi = angular_marker(center, aux, merge="cat", tau=tau)
+    mean, lse = phi[:, :, 0], phi[:, :, 1]
+    dmax = (aux - center.unsqueeze(1)).amax(2)
+    eps = 1e-9
+    assert torch.all(dmax <= lse + eps) and torch.all(lse <= dmax + tau * math.log(c) + eps)
+    assert torch.all(mean <= dmax + eps)
+
+
+@given(shapes, st.integers(0, 2**16))
+def test_loss_nonnegative_and_zero_for_exact_reconstruction(shape, seed):
+    b, a, c, h, w = shape
+    r = randn(seed, b, a + 1, c, h, w)
+    assert subspace_loss(r, randn(seed + 1, *r.shape)) >= 0
+    assert subspace_loss(r, r) == 0
+    # A full-rank subspace with identity projections reconstructs r* exactly.
+    sub = ManifoldSubspace(c, rank=c, dtype=torch.float64)
+    with torch.no_grad():
+        sub.down.weight.copy_(torch.eye(c).view(c, c, 1, 1)); sub.down.bias.zero_()
+        sub.up.weight.copy_(torch.eye(c).view(c, c, 1, 1)); sub.up.bias.zero_()
+    out = sub(r[:, 0], r[:, 1:], r[:, 1:])
+    assert SubspaceRegularization()(out.r_star, out.r_proj) == 0
+
+
+def test_regularization_weight_and_normalisation():
+    r_star, r_proj = torch.ones(2, 3, 4, 5, 6), torch.zeros(2, 3, 4, 5, 6)
+    r_proj[0, 0, 0, 0, 0] = 3.0  # (1 - 3)^2 = 4 instead of 1: adds 3 to the sum of squares
+    n = r_star.numel()
+    assert torch.isclose(SubspaceRegularization(weight=0.5)(r_star, r_proj), torch.tensor(0.5 * (n + 3) / n))
+
+
+def test_parameters_and_macs_reproduce_the_paper():
+    from torch.utils.flop_counter import FlopCounterMode
+    paper = {64: 3.52e3, 128: 11.10e3, 320: 66.06e3, 512: 167e3}
+    sizes = {64: (120, 160), 128: (60, 80), 320: (30, 40), 512: (15, 20)}
+    total, macs = 0, 0
+    for c, expected in paper.items():
+        block = FoPASM(c).eval()
+        n = sum(p.numel() for p in block.parameters())
+        assert abs(n - expected) / expected < 0.03, (c, n)
+        total += n
+        h, w = sizes[c]
+        with FlopCounterMode(display=False) as counter:
+            block(torch.zeros(1, c, h, w), torch.zeros(1, 4, c, h, w))
+        macs += counter.get_total_flops() / 2
+    assert abs(total - 0.248e6) / 0.248e6 < 0.02, total
+    assert abs(macs - 1.043e9) / 1.043e9 < 0.05, macs
+
+
+def test_gradcheck_float64():
+    block = randomize(FoPASM(4, embed_dim=3, rank=2, drop=0.0, dtype=torch.float64), 1)
+    center = randn(0, 1, 4, 3, 2).requires_grad_()
+    aux = randn(1, 1, 2, 4, 3, 2).requires_grad_()
+
+    def f(center, aux):
+        out = block(center, aux)
+        return out.center, out.aux, out.reg_loss
+
+    assert torch.autograd.gradcheck(f, (center, aux))
+
+
+def test_gradients_reach_every_parameter():
+    block = FoPASM(16)
+    with torch.no_grad():
+        block.gamma.fill_(0.5)
+    out = block(torch.randn(2, 16, 5, 5), torch.randn(2, 3, 16, 5, 5))
+    (out.center.sum() + out.aux.sum() + out.reg_loss).backward()
+    for name, p in block.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_state_dict_round_trip():
+    a, b = randomize(FoPASM(32), 3).eval(), FoPASM(32).eval()
+    b.load_state_dict(a.state_dict())
+    x, y = torch.randn(1, 32, 6, 6), torch.randn(1, 2, 32, 6, 6)
+    oa, ob = a(x, y), b(x, y)
+    assert all(torch.equal(u, v) for u, v in zip(oa, ob))
+
+
+def test_compile_fullgraph_equals_eager():
+    block = randomize(FoPASM(16), 2).eval()
+    x, y = torch.randn(2, 16, 6, 7), torch.randn(2, 3, 16, 6, 7)
+    compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
+    for got, want in zip(compiled(x, y), block(x, y)):
+        torch.testing.assert_close(got, want)
+
+
+def test_export_succeeds():
+    block = randomize(FoPASM(16), 2).eval()
+    x, y = torch.randn(2, 16, 6, 7), torch.randn(2, 3, 16, 6, 7)
+    program = torch.export.export(block, (x, y))
+    for got, want in zip(program.module()(x, y), block(x, y)):
+        torch.testing.assert_close(got, want)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
+def test_pooling_stays_finite_for_large_differences(dtype):
+    center = torch.zeros(1, 8, 3, 3, dtype=dtype)
+    aux = torch.empty(1, 2, 8, 3, 3).uniform_(-1e4, 1e4).to(dtype)
+    aux[0, 0, 0] = 1e4
+    aux[0, 1] = -1e4
+    phi = angular_marker(center, aux, merge="cat")
+    assert torch.isfinite(phi).all()
+    assert torch.allclose(phi[0, 0, 1].float(), torch.full((3, 3), 1e4), rtol=1e-2)
+
+
+def test_block_finite_under_bf16_autocast():
+    block = randomize(FoPASM(16), 0)
+    x, y = torch.randn(1, 16, 4, 4) * 1e4, torch.randn(1, 2, 16, 4, 4) * 1e4
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = block(x, y)
+    assert all(torch.isfinite(t).all() for t in out)
+
+
+def test_center_only_and_none_aux():
+    block = randomize(FoPASM(8), 0).eval()
+    x = torch.randn(2, 8, 4, 4)
+    a, b = block(x, None), block(x, torch.empty(2, 0, 8, 4, 4))
+    assert a.aux.shape == (2, 0, 8, 4, 4) and torch.equal(a.center, b.center)
+
+
+def test_ablation_options_change_structure():
+    n = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    full = FoPASM(64)
+    assert n(FoPASM(64, marker=False)) == n(full) - n(full.marker)
+    assert FoPASM(64, merge="cat").marker.proj.in_channels == 2
+    assert FoPASM(64, merge="cat", lse_pool=False).marker.proj.in_channels == 1
+    assert FoPASM(64, regularization=False)(torch.randn(1, 64, 2, 2), torch.randn(1, 1, 64, 2, 2)).reg_loss == 0
+    no_mani = FoPASM(64, manifold=False)
+    assert not hasattr(no_mani.subspace, "down") and no_mani.reg is None
+    assert FoPASM(64, gamma_init=0.25).gamma.item() == 0.25
+    assert FoPASM(64, rank=4).subspace.rank == 4 and FoPASM(64, hidden_dim=8).marker.hidden_dim == 8
+
+
+def test_ablations_run_and_low_pass_keeps_shape():
+    x, y = torch.randn(1, 16, 5, 6), torch.randn(1, 3, 16, 5, 6)
+    for kw in [dict(marker=False), dict(manifold=False), dict(mean_pool=False), dict(lse_pool=False),
+               dict(merge="cat"), dict(marker_lowpass=3), dict(residual_lowpass=5), dict(tau=1.0)]:
+        out = randomize(FoPASM(16, **kw), 0)(x, y)
+        assert out.center.shape == x.shape and out.aux.shape == y.shape, kw
+
+
+def test_manifold_off_leaves_center_and_updates_aux():
+    block = randomize(FoPASM(8, manifold=False, drop=0.0), 0)
+    x, y = torch.randn(1, 8, 3, 3), torch.randn(1, 2, 8, 3, 3)
+    out = block(x, y)
+    assert torch.equal(out.center, x)
+    torch.testing.assert_close(out.aux, y + block.gamma * block.marker(x, y))
+
+
+@pytest.mark.parametrize(
+    "center, aux, match",
+    [
+        (torch.randn(8, 4, 4), torch.randn(1, 2, 8, 4, 4), "center must be"),
+        (torch.randn(1, 8, 4, 4), torch.randn(1, 8, 4, 4), "aux must be"),
+        (torch.randn(1, 6, 4, 4), torch.randn(1, 2, 6, 4, 4), "channels=8"),
+        (torch.randn(2, 8, 4, 4), torch.randn(1, 2, 8, 4, 4), "does not match center"),
+        (torch.randn(1, 8, 4, 4), torch.randn(1, 2, 8, 4, 5), "does not match center"),
+    ],
+)
+def test_shape_errors_name_the_argument(center, aux, match):
+    with pytest.raises(FoPASMError, match=match):
+        FoPASM(8)(center, aux)
+
+
+def test_dtype_error():
+    with pytest.raises(TypeError, match="floating point"):
+        FoPASM(8)(torch.ones(1, 8, 2, 2, dtype=torch.long), torch.ones(1, 1, 8, 2, 2, dtype=torch.long))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(tau=0.0), "tau must be > 0"),
+        (dict(tau=-1.0), "tau must be > 0"),
+        (dict(merge="mul"), "merge must be"),
+        (dict(mean_pool=False, lse_pool=False), "pooling"),
+        (dict(marker_lowpass=4), "odd kernel"),
+        (dict(residual_lowpass=-1), "odd kernel"),
+        (dict(drop=1.0), "drop must be"),
+        (dict(rank=0), "rank must be"),
+        (dict(embed_dim=0), "embed_dim must be"),
+        (dict(reg_weight=-1.0), "lambda"),
+    ],
+)
+def test_option_errors_name_the_option(kwargs, match):
+    with pytest.raises(FoPASMError, match=match):
+        FoPASM(8, **kwargs)
+
+
+def test_functional_errors():
+    with pytest.raises(FoPASMError, match="tau"):
+        angular_marker(torch.randn(1, 2, 2, 2), torch.randn(1, 1, 2, 2, 2), tau=0)
+    with pytest.raises(FoPASMError, match="same shape"):
+        subspace_loss(torch.zeros(1, 2), torch.zeros(1, 3))
+
+
+def test_extra_repr_and_public_api():
+    assert "channels=64" in repr(FoPASM(64))
+    assert fopasm.__all__ == sorted(fopasm.__all__)
+    for name in fopasm.__all__:
+        assert hasattr(fopasm, name)
