@@ -80,9 +80,9 @@ def angular_marker(
     ``P_s = tau * logsumexp_c(D_s / tau)``. ``merge="add"`` gives ``Phi_s = A_s + P_s`` (the full LFX
     row of the marker ablation), ``"cat"`` gives ``Concat(A_s, P_s)`` (the equation as printed).
 
-    The log-sum-exp is evaluated as ``m + tau * log(sum(exp((D - m) / tau)))`` with ``m = max_c D``,
-    so it stays finite for any finite ``D`` in every floating dtype (``D / tau`` alone overflows
-    float16 for ``|D| > 4.6e3``).
+    The log-sum-exp is evaluated as ``m + tau * log(sum_c(exp((D - m) / tau)))`` with ``m = max_c D``:
+    every exponent is <= 0, so it is finite for any finite ``D`` in every floating dtype (``D / tau``
+    alone overflows float16 for ``|D| > 4.6e3``).
 
     Args:
         center: ``(b, c, h, w)`` center-view feature X_c.
@@ -109,13 +109,16 @@ def angular_marker(
     if not (mean_pool or lse_pool):
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
-    d = lowpass(aux - center.unsqueeze(1), lowpass_kernel)
+    # expand_as: the same values as broadcasting, but a faster elementwise kernel on CPU.
+    d = lowpass(aux - center.unsqueeze(1).expand_as(aux), lowpass_kernel)
     parts = []
     if mean_pool:
         parts.append(d.mean(dim=2, keepdim=True))
     if lse_pool:
         m = d.amax(dim=2, keepdim=True)
-        parts.append(m + tau * torch.logsumexp((d - m) / tau, dim=2, keepdim=True))
+        # In place on a fresh temporary: three passes instead of six allocations.
+        e = torch.sub(d, m).mul_(1.0 / tau).exp_()
+        parts.append(m + tau * torch.log(e.sum(dim=2, keepdim=True)))
     if len(parts) == 1:
         return parts[0]
     return parts[0] + parts[1] if merge == "add" else torch.cat(parts, dim=2)
@@ -136,7 +139,6 @@ def subspace_loss(r_star: Tensor, r_proj: Tensor) -> Tensor:
     """
     if r_star.shape != r_proj.shape:
         raise FoPASMError(f"r_star {tuple(r_star.shape)} and r_proj {tuple(r_proj.shape)} must have the same shape")
-    diff = r_star - r_proj
-    if diff.dtype in (torch.float16, torch.bfloat16):
-        diff = diff.float()
-    return diff.pow(2).mean()
+    if r_star.dtype in (torch.float16, torch.bfloat16) or r_proj.dtype in (torch.float16, torch.bfloat16):
+        r_star, r_proj = r_star.float(), r_proj.float()
+    return F.mse_loss(r_proj, r_star)

@@ -21,6 +21,12 @@ from .functional import angular_marker, check_kernel, check_views
 __all__ = ["FoPMarker"]
 
 
+def _add_optional(a: Tensor | None, b: Tensor | None) -> Tensor | None:
+    if a is None:
+        return b
+    return a if b is None else a + b
+
+
 class FoPMarker(nn.Module):
     """Angular markers of the auxiliary views and their conditional residuals.
 
@@ -96,10 +102,13 @@ class FoPMarker(nn.Module):
         b, a = aux.shape[:2]
         phi = self.angular_marker(center, aux).flatten(0, 1)
         x = aux.flatten(0, 1)
-        z = self.proj(phi)
-        # W_down([Z, X]) split by input channels: the same map, without materialising the concatenation.
-        w, d = self.down.weight, self.embed_dim
-        h = F.conv2d(z, w[:, :d], self.down.bias) + F.conv2d(x, w[:, d:])
+        # W_down([Z, X]) with Z = W_q(Phi), split by input channels: W_down^x X + (W_down^z W_q) Phi + bias.
+        # The same map as the equation without materialising Z or the concatenation; Phi has 1-2 channels,
+        # so folding W_q costs nothing and saves two passes over a (b*a, d, h, w) tensor.
+        w_z, w_x = self.down.weight[:, : self.embed_dim, 0, 0], self.down.weight[:, self.embed_dim:]
+        w_phi = (w_z @ self.proj.weight[:, :, 0, 0])[..., None, None]
+        bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
+        h = F.conv2d(x, w_x.contiguous(), bias) + F.conv2d(phi, w_phi)
         return self.up(self.act(h)).unflatten(0, (b, a))
 
     def extra_repr(self) -> str:

@@ -99,12 +99,14 @@ class ManifoldSubspace(nn.Module):
             raise FoPASMError(f"residuals {tuple(residuals.shape)} must have the shape of aux {tuple(aux.shape)}")
         if not self.project:
             r_aux = lowpass(self.drop(residuals), self.lowpass)
-            return SubspaceOutput(center, aux + self.gamma * r_aux, residuals, residuals)
+            return SubspaceOutput(center, torch.addcmul(aux, self.gamma, r_aux), residuals, residuals)
         r_star = torch.cat([center.unsqueeze(1), residuals], dim=1)
         b, s = r_star.shape[:2]
         r_proj = self.up(self.down(r_star.flatten(0, 1))).unflatten(0, (b, s))
         r_tilde = lowpass(self.drop(r_proj), self.lowpass)
-        return SubspaceOutput(center + self.gamma * r_tilde[:, 0], aux + self.gamma * r_tilde[:, 1:], r_star, r_proj)
+        # addcmul: X + gamma * r in one pass over the views (gamma is a 0-dim parameter).
+        return SubspaceOutput(torch.addcmul(center, self.gamma, r_tilde[:, 0]),
+                              torch.addcmul(aux, self.gamma, r_tilde[:, 1:]), r_star, r_proj)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, rank={self.rank}, lowpass={self.lowpass}, project={self.project}"
