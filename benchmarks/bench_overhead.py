@@ -1,0 +1,165 @@
+"""What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
+
+    python benchmarks/bench_overhead.py [--threads 1] [--repeats 5] [--size 480 640] [--views 5]
+
+Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
+no grad), training-step latency (forward, backward, AdamW step) and peak memory, for batch 1. The two
+models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits both alike; medians of
+``--repeats`` runs after warm-up. Peak memory: each model and mode runs once in a fresh subprocess; on
+CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the high-water mark of the
+resident set (VmHWM, reset through /proc/self/clear_refs) above the resident set before the run.
+Writes results/overhead.{md,json}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from _common import machine, markdown_table, time_alternating, write_results  # noqa: E402
+from lfx.models import build_lfx  # noqa: E402
+
+
+def build(name: str, variant: str, views: int, device: torch.device) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return build_lfx("seg", variant, num_views=views, num_classes=14, fopasm=(name == "lfx")).to(device)
+
+
+def count_macs(model: torch.nn.Module, x: torch.Tensor) -> int:
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        model.eval()(x)
+    return counter.get_total_flops() // 2
+
+
+def train_step_fn(model, x, target):
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
+
+    def step():
+        model.train()
+        out = model(x)
+        loss = torch.nn.functional.cross_entropy(out.logits, target, ignore_index=255) + out.reg_loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return step
+
+
+def _rss_kib(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def peak_memory_child(args) -> None:
+    """Run in a fresh subprocess: print the peak memory (bytes) of one forward or one training step."""
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    model = build(args.child, args.variant, args.views, device)
+    x = torch.randn(1, args.views, 3, *args.size, device=device)
+    target = torch.randint(0, 14, (1, *args.size), device=device)
+    run = train_step_fn(model, x, target) if args.mode == "train_step" else None
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    else:
+        Path("/proc/self/clear_refs").write_text("5")  # reset the high-water mark to the current RSS
+        base = _rss_kib("VmRSS") * 1024
+    if run is None:
+        with torch.no_grad():
+            model.eval()(x)
+    else:
+        run()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated() - base
+    else:
+        peak = _rss_kib("VmHWM") * 1024 - base
+    print(json.dumps({"peak": peak}))
+
+
+def peak_memory(name: str, mode: str, args) -> int:
+    cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant,
+           "--views", str(args.views), "--size", *map(str, args.size), "--threads", str(args.threads),
+           "--device", args.device]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["peak"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads (default 1, the stable setting)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
+    parser.add_argument("--views", type=int, default=5)
+    parser.add_argument("--variant", default="b2")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--mode", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        return peak_memory_child(args)
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    models = {name: build(name, args.variant, args.views, device) for name in ("lfx", "cmnext")}
+    x = torch.randn(1, args.views, 3, *args.size, device=device)
+    target = torch.randint(0, 14, (1, *args.size), device=device)
+    params = {n: sum(p.numel() for p in m.parameters()) for n, m in models.items()}
+    macs = {n: count_macs(m, x) for n, m in models.items()}
+    print("params", params, "MACs", macs, flush=True)
+
+    def forward(model):
+        def run():
+            with torch.no_grad():
+                model.eval()(x)
+        return run
+
+    fwd = time_alternating({n: forward(m) for n, m in models.items()}, repeats=args.repeats,
+                           warmup=args.warmup, device=device)
+    print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
+    train = None
+    if not args.no_train:
+        train = time_alternating({n: train_step_fn(m, x, target) for n, m in models.items()},
+                                 repeats=args.repeats, warmup=args.warmup, device=device)
+        print("train", {n: v["median"] for n, v in train.items()}, flush=True)
+    memory = {n: {mode: peak_memory(n, mode, args) for mode in ("forward", "train_step")} for n in models}
+    print("memory", memory, flush=True)
+
+    def pct(a, b):
+        return f"{100 * (a / b - 1):+.2f}%"
+
+    rows = [
+        ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
+        ["GMACs", f"{macs['cmnext'] / 1e9:.2f}", f"{macs['lfx'] / 1e9:.2f}", pct(macs["lfx"], macs["cmnext"])],
+        ["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
+         pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])],
+    ]
+    if train:
+        rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
+                     pct(train["lfx"]["median"], train["cmnext"]["median"])])
+    for mode in ("forward", "train_step"):
+        rows.append([f"peak memory, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
+                     f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])
+    info = machine(args.threads)
+    md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
+          f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch 1, device {args.device}, "
+          f"{args.threads} thread(s); latencies are medians of {args.repeats} alternating runs after "
+          f"{args.warmup} warm-up run(s).\n\n"
+          + markdown_table(["", f"CMNeXt-{args.variant.upper()}", f"LFX-{args.variant.upper()}", "LFX vs CMNeXt"], rows)
+          + f"\n\nMachine: `{info}`\n")
+    print(write_results("overhead", md, {"machine": info, "params": params, "macs": macs, "forward": fwd,
+                                         "train": train, "memory": memory, "args": vars(args)}))
+
+
+if __name__ == "__main__":
+    main()
