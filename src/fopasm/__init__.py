@@ -9,7 +9,7 @@ Example:
 """
 
 from ._errors import FoPASMError
-from . import functional
+from . import functional, lightfield
 from .block import FoPASM, FoPASMOutput
 from .marker import FoPMarker
 from .subspace import ManifoldSubspace, SubspaceOutput, SubspaceRegularization
@@ -25,4 +25,5 @@ __all__ = [
     "SubspaceOutput",
     "SubspaceRegularization",
     "functional",
+    "lightfield",
 ]

@@ -88,9 +88,7 @@ def _named_aux(name: str, nu: int, nv: int) -> list[tuple[int, int]]:
     return grid  # "lf80"
 
 
-def view_set(
-    spec: str | Sequence[Sequence[int]], angular: Sequence[int] = (9, 9)
-) -> list[tuple[int, int]]:
+def view_set(spec: str | Sequence[Sequence[int]], angular: Sequence[int] = (9, 9)) -> list[tuple[int, int]]:
     """The 0-based ``(u, v)`` of a view set, center first.
 
     Args:
@@ -113,7 +111,9 @@ def view_set(
     nu, nv = _check_angular(angular)
     if isinstance(spec, str):
         if spec not in VIEW_SETS:
-            raise FoPASMError(f"unknown view set {spec!r}; valid names are {VIEW_SETS}, or pass a list of (u, v)")
+            raise FoPASMError(
+                f"unknown view set {spec!r}; valid names are {VIEW_SETS}, or pass a list of (u, v)"
+            )
         if nu % 2 == 0 or nv % 2 == 0:
             raise FoPASMError(
                 f"named view sets need an odd angular size so the center is a view, got angular={angular!r}; "
@@ -226,7 +226,9 @@ def focal_stack(lf: Tensor, n: int, disparity_range: tuple[float, float], **kwar
     if not isinstance(n, int) or n < 1:
         raise FoPASMError(f"n must be an int >= 1, got n={n!r}")
     if len(disparity_range) != 2 or not disparity_range[0] <= disparity_range[1]:
-        raise FoPASMError(f"disparity_range must be (d_min, d_max) with d_min <= d_max, got {disparity_range!r}")
+        raise FoPASMError(
+            f"disparity_range must be (d_min, d_max) with d_min <= d_max, got {disparity_range!r}"
+        )
     lo, hi = float(disparity_range[0]), float(disparity_range[1])
     alphas = torch.linspace(lo, hi, n) if n > 1 else torch.tensor([(lo + hi) / 2])
     return refocus(lf, alphas, **kwargs)
@@ -306,7 +308,9 @@ def flip_views(
     """
     if not isinstance(views, Tensor) or views.dim() < 4 or views.shape[-4] != len(coords):
         shape = tuple(views.shape) if isinstance(views, Tensor) else type(views).__name__
-        raise FoPASMError(f"views must be (..., S, C, H, W) with S = len(coords) = {len(coords)}, got {shape}")
+        raise FoPASMError(
+            f"views must be (..., S, C, H, W) with S = len(coords) = {len(coords)}, got {shape}"
+        )
     index = mirror_index(coords, angular, horizontal=horizontal)
     picked = views.index_select(-4, torch.tensor(index, device=views.device))
     return picked.flip(-1 if horizontal else -2)
@@ -315,7 +319,9 @@ def flip_views(
 def flip_focal_stack(stack: Tensor, *, horizontal: bool = True) -> Tensor:
     """Mirror focal slices ``(..., N, C, H, W)`` spatially; the slice order (focus depth) is kept."""
     if not isinstance(stack, Tensor) or stack.dim() < 3:
-        raise FoPASMError(f"stack must be (..., N, C, H, W), got {getattr(stack, 'shape', type(stack).__name__)}")
+        raise FoPASMError(
+            f"stack must be (..., N, C, H, W), got {getattr(stack, 'shape', type(stack).__name__)}"
+        )
     return stack.flip(-1 if horizontal else -2)
 
 
@@ -329,7 +335,7 @@ def scale_crop_flip(
     flip: bool = False,
     coords: Sequence[Sequence[int]] | None = None,
     angular: Sequence[int] = (9, 9),
-    label_fill: int | float = 255,
+    label_fill: float = 255,
 ) -> tuple[Tensor, Tensor]:
     """One resize, crop and horizontal flip applied to all views of a sample and to its label.
 
@@ -366,7 +372,9 @@ def scale_crop_flip(
     size = (max(1, round(h * scale)), max(1, round(w * scale)))
     if size != (h, w):
         views = F.interpolate(views, size=size, mode="bilinear", align_corners=False, antialias=scale < 1)
-        label = F.interpolate(label[None, None].double(), size=size, mode="nearest-exact")[0, 0].to(label.dtype)
+        label = F.interpolate(label[None, None].double(), size=size, mode="nearest-exact")[0, 0].to(
+            label.dtype
+        )
     ch, cw = crop if crop is not None else size
     top, left = offset
     ph, pw = max(ch, size[0]), max(cw, size[1])
