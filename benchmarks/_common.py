@@ -45,11 +45,12 @@ def sync(device: torch.device) -> None:
 
 
 def time_alternating(fns: dict[str, Callable[[], object]], *, repeats: int = 5, warmup: int = 2,
-                     device: torch.device = torch.device("cpu")) -> dict[str, dict]:
+                     device: torch.device | None = None) -> dict[str, dict]:
     """Run the candidates in turn (a, b, a, b, ...) so machine noise hits all of them alike.
 
     Returns per name the median, min and all timings in seconds.
     """
+    device = device or torch.device("cpu")
     for _ in range(warmup):
         for fn in fns.values():
             fn()
@@ -77,3 +78,32 @@ def write_results(name: str, markdown: str, data: dict) -> Path:
     md.write_text(markdown + "\n")
     (RESULTS / f"{name}.json").write_text(json.dumps(data, indent=2, default=str) + "\n")
     return md
+
+
+# Peak memory on CPU. PyTorch's CPU allocator keeps no statistics, so a measuring child process runs with
+# glibc's mmap threshold at 64 KiB: every tensor of that size or more is its own mapping, returned to the
+# system when freed, so the resident set follows the memory in use and its high-water mark (VmHWM,
+# resettable through /proc/self/clear_refs) is the peak.
+MEMORY_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "0"}
+
+
+def _status_kib(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def peak_memory_of(fn: Callable[[], object], device: torch.device | None = None) -> int:
+    """Bytes above the memory in use before ``fn()``, at its peak (run a warm-up call first)."""
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        base = torch.cuda.memory_allocated(device)
+        fn()
+        torch.cuda.synchronize(device)
+        return torch.cuda.max_memory_allocated(device) - base
+    Path("/proc/self/clear_refs").write_text("5")
+    base = _status_kib("VmRSS")
+    fn()
+    return (_status_kib("VmHWM") - base) * 1024

@@ -10,11 +10,12 @@ Writes results/block_vs_literal.{md,json}.
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import torch
 import torch.nn.functional as F
-
 from _common import machine, markdown_table, time_alternating, write_results
+
 from fopasm import FoPASM
 
 STAGES = [(64, 120, 160), (128, 60, 80), (320, 30, 40), (512, 15, 20)]
@@ -43,6 +44,11 @@ def literal_fopasm(block: FoPASM, center: torch.Tensor, aux: torch.Tensor):
     return outputs[0], torch.stack(outputs[1:], dim=1), loss
 
 
+def train_step(fn, center, aux) -> None:
+    out = fn(center, aux)
+    (out[0].mean() + out[1].mean() + out[2]).backward()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=1)
@@ -61,17 +67,14 @@ def main() -> None:
         with torch.no_grad():
             ours, ref = block(center, aux), literal_fopasm(block, center, aux)
             err = max((a - b).abs().max().item() for a, b in zip(ours, ref))
-            infer = time_alternating({"fopasm": lambda: block(center, aux),
-                                      "literal": lambda: literal_fopasm(block, center, aux)}, repeats=args.repeats)
+            infer = time_alternating({"fopasm": partial(block, center, aux),
+                                      "literal": partial(literal_fopasm, block, center, aux)}, repeats=args.repeats)
         block.train()
         block.subspace.drop.p = 0.0  # keep the two paths comparable (dropout draws differ otherwise)
         c_req, a_req = center.clone().requires_grad_(), aux.clone().requires_grad_()
 
-        def step(fn):
-            out = fn(block, c_req, a_req) if fn is literal_fopasm else block(c_req, a_req)
-            (out[0].mean() + out[1].mean() + out[2]).backward()
-
-        train = time_alternating({"fopasm": lambda: step(None), "literal": lambda: step(literal_fopasm)},
+        train = time_alternating({"fopasm": partial(train_step, block, c_req, a_req),
+                                  "literal": partial(train_step, partial(literal_fopasm, block), c_req, a_req)},
                                  repeats=args.repeats)
         block.subspace.drop.p = 0.1
         r_inf = infer["literal"]["median"] / infer["fopasm"]["median"]

@@ -5,9 +5,9 @@
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for batch 1. The two
 models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits both alike; medians of
-``--repeats`` runs after warm-up. Peak memory: each model and mode runs once in a fresh subprocess; on
-CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the high-water mark of the
-resident set (VmHWM, reset through /proc/self/clear_refs) above the resident set before the run.
+``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
+warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
+set's high-water mark above the one before the run (see ``_common.peak_memory_of``).
 Writes results/overhead.{md,json}.
 """
 
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,8 +24,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from _common import machine, markdown_table, time_alternating, write_results  # noqa: E402
-from lfx.models import build_lfx  # noqa: E402
+from _common import MEMORY_ENV, machine, markdown_table, peak_memory_of, time_alternating, write_results
+from lfx.models import build_lfx
 
 
 def build(name: str, variant: str, views: int, device: torch.device) -> torch.nn.Module:
@@ -51,13 +52,6 @@ def train_step_fn(model, x, target):
     return step
 
 
-def _rss_kib(field: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    raise RuntimeError(f"{field} not in /proc/self/status")
-
-
 def peak_memory_child(args) -> None:
     """Run in a fresh subprocess: print the peak memory (bytes) of one forward or one training step."""
     torch.set_num_threads(args.threads)
@@ -65,32 +59,21 @@ def peak_memory_child(args) -> None:
     model = build(args.child, args.variant, args.views, device)
     x = torch.randn(1, args.views, 3, *args.size, device=device)
     target = torch.randint(0, 14, (1, *args.size), device=device)
-    run = train_step_fn(model, x, target) if args.mode == "train_step" else None
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-        base = torch.cuda.memory_allocated()
+    if args.mode == "train_step":
+        run = train_step_fn(model, x, target)
     else:
-        Path("/proc/self/clear_refs").write_text("5")  # reset the high-water mark to the current RSS
-        base = _rss_kib("VmRSS") * 1024
-    if run is None:
-        with torch.no_grad():
-            model.eval()(x)
-    else:
-        run()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-        peak = torch.cuda.max_memory_allocated() - base
-    else:
-        peak = _rss_kib("VmHWM") * 1024 - base
-    print(json.dumps({"peak": peak}))
+        def run():
+            with torch.no_grad():
+                model.eval()(x)
+    run()  # warm-up: one-time allocations (optimizer state, kernels' workspaces) are not the step's peak
+    print(json.dumps({"peak": peak_memory_of(run, device)}))
 
 
 def peak_memory(name: str, mode: str, args) -> int:
     cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant,
            "--views", str(args.views), "--size", *map(str, args.size), "--threads", str(args.threads),
            "--device", args.device]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **MEMORY_ENV}).stdout
     return json.loads(out.strip().splitlines()[-1])["peak"]
 
 
