@@ -10,9 +10,13 @@ Example:
 
 from ._errors import FoPASMError
 from . import functional, lightfield
+from .adapters import adapter_parameter_counts, freeze_backbone, load_adapter, print_trainable_parameters, save_adapter
 from .block import FoPASM, FoPASMOutput
+from .discovery import StageInfo, find_stages
+from .fusion import ViewFusion
 from .marker import FoPMarker
 from .subspace import ManifoldSubspace, SubspaceOutput, SubspaceRegularization
+from .wrap import LightFieldBackbone, WrapOutput, wrap
 
 __version__ = "0.1.0"
 
@@ -21,9 +25,20 @@ __all__ = [
     "FoPASMError",
     "FoPASMOutput",
     "FoPMarker",
+    "LightFieldBackbone",
     "ManifoldSubspace",
+    "StageInfo",
     "SubspaceOutput",
     "SubspaceRegularization",
+    "ViewFusion",
+    "WrapOutput",
+    "adapter_parameter_counts",
+    "find_stages",
+    "freeze_backbone",
     "functional",
     "lightfield",
+    "load_adapter",
+    "print_trainable_parameters",
+    "save_adapter",
+    "wrap",
 ]

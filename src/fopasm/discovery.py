@@ -17,6 +17,7 @@ a ``downsample`` child (timm ConvNeXt, PVTv2, Swin) or the sibling in between (t
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -80,9 +81,9 @@ def read_layout(shape: Sequence[int], size: tuple[int, int], prefer: str | None 
                 found.append(("NCHW", s, shape[1]))
             if _spatial_ok(shape[1], h, s) and _spatial_ok(shape[2], w, s):
                 found.append(("NHWC", s, shape[3]))
-        elif len(shape) == 3 and shape[1] > 1:
-            if any(shape[1] == a * b for a in {h // s, math.ceil(h / s)} for b in {w // s, math.ceil(w / s)}):
-                found.append(("NLC", s, shape[2]))
+        elif len(shape) == 3 and shape[1] > 1 and any(
+                shape[1] == a * b for a in {h // s, math.ceil(h / s)} for b in {w // s, math.ceil(w / s)}):
+            found.append(("NLC", s, shape[2]))
     if not found:
         return None
     for cand in found:  # an ambiguous shape (c == h == w) follows the backbone's declared format
@@ -190,12 +191,16 @@ def _downsample_chain(stage: _Record, prev: Tensor, records: dict[str, _Record])
     chain: list[_Record] = []
     if stage.inp is None:
         return None
-    if stage.inp is not prev:
-        between = [r for r in records.values()
-                   if r.inp is prev and r.out is stage.inp and not stage.name.startswith(r.name + ".")]
-        if not between:
+    target = stage.inp
+    while target is not prev:  # walk back from the stage's input to prev through at most 3 modules
+        producers = [r for r in records.values() if r.out is target and r.inp is not None
+                     and not stage.name.startswith(r.name + ".") and not r.name.startswith(stage.name + ".")]
+        # an in-place module (its output is its input) would be silently skipped: not separable
+        if not producers or len(chain) == 3 or any(_is_passthrough(r) for r in producers):
             return None
-        chain.append(min(between, key=lambda r: r.name.count(".")))
+        step = min(producers, key=lambda r: r.name.count("."))
+        chain.insert(0, step)
+        target = step.inp
     inner = records.get(f"{stage.name}.downsample")
     if inner is not None and not _is_passthrough(inner):
         chain.append(inner)
@@ -264,7 +269,7 @@ def find_stages(
                 "stages=['layer1', 'layer2', 'layer3', 'layer4'], layout='NCHW') with names from "
                 "backbone.named_modules(); fopasm.discovery.find_stages(backbone, stages=[...]) checks them."
             )
-        parent, by_stride = min(found, key=lambda pg: (pg[0].count(".") if pg[0] else -1, min(
+        _, by_stride = min(found, key=lambda pg: (pg[0].count(".") if pg[0] else -1, min(
             r.order for r in pg[1].values())))
         picked = [by_stride[s] for s in STRIDES]
     else:
@@ -295,6 +300,6 @@ def find_stages(
                                chain[1] if chain else None))
         prev = r.out
     strides = [i.stride for i in infos]
-    if any(b <= a for a, b in zip(strides, strides[1:])):
+    if any(b <= a for a, b in itertools.pairwise(strides)):
         raise FoPASMError(f"stages {[i.name for i in infos]} have strides {strides}; they must increase")
     return infos

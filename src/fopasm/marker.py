@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
@@ -99,9 +100,10 @@ class FoPMarker(nn.Module):
 
     def forward(self, center: Tensor, aux: Tensor) -> Tensor:
         check_views(center, aux, self.channels)
-        b, a = aux.shape[:2]
-        phi = self.angular_marker(center, aux).flatten(0, 1)
-        x = aux.flatten(0, 1)
+        b = aux.shape[0]
+        # Views are folded into the batch: one set of weights, any number of views, no loop.
+        phi = rearrange(self.angular_marker(center, aux), "b a m h w -> (b a) m h w")
+        x = rearrange(aux, "b a c h w -> (b a) c h w")
         # W_down([Z, X]) with Z = W_q(Phi), split by input channels: W_down^x X + (W_down^z W_q) Phi + bias.
         # The same map as the equation without materialising Z or the concatenation; Phi has 1-2 channels,
         # so folding W_q costs nothing and saves two passes over a (b*a, d, h, w) tensor.
@@ -109,7 +111,7 @@ class FoPMarker(nn.Module):
         w_phi = (w_z @ self.proj.weight[:, :, 0, 0])[..., None, None]
         bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
         h = F.conv2d(x, w_x.contiguous(), bias) + F.conv2d(phi, w_phi)
-        return self.up(self.act(h)).unflatten(0, (b, a))
+        return rearrange(self.up(self.act(h)), "(b a) c h w -> b a c h w", b=b)
 
     def extra_repr(self) -> str:
         return (f"channels={self.channels}, embed_dim={self.embed_dim}, hidden_dim={self.hidden_dim}, "

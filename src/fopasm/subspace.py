@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
@@ -101,8 +102,8 @@ class ManifoldSubspace(nn.Module):
             r_aux = lowpass(self.drop(residuals), self.lowpass)
             return SubspaceOutput(center, torch.addcmul(aux, self.gamma, r_aux), residuals, residuals)
         r_star = torch.cat([center.unsqueeze(1), residuals], dim=1)
-        b, s = r_star.shape[:2]
-        r_proj = self.up(self.down(r_star.flatten(0, 1))).unflatten(0, (b, s))
+        r_proj = self.up(self.down(rearrange(r_star, "b s c h w -> (b s) c h w")))
+        r_proj = rearrange(r_proj, "(b s) c h w -> b s c h w", b=r_star.shape[0])
         r_tilde = lowpass(self.drop(r_proj), self.lowpass)
         # addcmul: X + gamma * r in one pass over the views (gamma is a 0-dim parameter).
         return SubspaceOutput(torch.addcmul(center, self.gamma, r_tilde[:, 0]),
