@@ -1,0 +1,192 @@
+"""Train and evaluate LFX (CMNeXt + FoP-ASM) for light-field salient object detection on DUTLF-V2.
+
+``--representation sai`` feeds sub-aperture views cut from the 9x9 mosaic, ``fs`` the all-in-focus
+image followed by focal slices. With no --data-root (or with --synthetic) a small synthetic camouflage
+set is rendered in DUTLF-V2's layout (cached and seeded) and trained on from random initialisation:
+
+    python examples/train_lfx_dutlf.py --representation fs --out runs/dutlf_fs_syn
+    python examples/train_lfx_dutlf.py --data-root data/DUTLF-V2 --representation sai --pretrained mit_b2.pth
+    torchrun --nproc_per_node=4 examples/train_lfx_dutlf.py --data-root ... --out ...
+
+Loss: BCE + IoU on one logit channel (+ FoP-ASM's reg_loss). Evaluation at the GT's native size:
+MAE, S-measure (alpha 0.5), max/mean/adaptive E- and F-measure (beta^2 0.3), as pysodmetrics computes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when run as a script
+
+from lfx import engine
+from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
+from lfx.figures import save_marker_figure, save_prediction_figure
+from lfx.metrics import SODMetrics, prepare_sod_prediction
+from lfx.synthetic import write_dutlf
+
+# Real data: architecture.md §6.1 (LF Tracy's 256x256) with the CMNeXt optimiser; synthetic: a CPU budget.
+REAL = {"variant": "b2", "size": [256, 256], "epochs": 100, "batch_size": 8, "lr": 6e-5, "warmup_epochs": 2,
+        "eval_every": 1}
+SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 40, "batch_size": 8, "lr": 1e-3, "warmup": 40,
+             "eval_every": 5, "num_samples": 160}
+METRIC_KEYS = ("MAE", "Sm", "maxE", "meanE", "adpE", "maxF", "meanF", "adpF")
+
+EPILOG = f"""recipes (flags left unset take these):
+  real data (--data-root): MiT-{REAL['variant']} (pass --pretrained mit_b2.pth), views and masks resized to
+    {REAL['size'][0]}x{REAL['size'][1]} with random scale 1-1.5, crop and h-flip, batch {REAL['batch_size']}, {REAL['epochs']} epochs, AdamW lr {REAL['lr']},
+    weight decay 0.01 (none on 1-D parameters), warm-up {REAL['warmup_epochs']} epochs then poly 0.9 per iteration;
+    evaluation at the GT's native size.
+  synthetic (no --data-root, or --synthetic): {SYNTHETIC['num_samples']} training + {SYNTHETIC['num_samples'] // 4} test camouflage scenes at
+    {SYNTHETIC['size'][0]}x{SYNTHETIC['size'][1]}, MiT-{SYNTHETIC['variant']} from random init, batch {SYNTHETIC['batch_size']}, {SYNTHETIC['epochs']} epochs, AdamW lr {SYNTHETIC['lr']},
+    warm-up {SYNTHETIC['warmup']} steps then poly 0.9, zoom 1-1.5x + crop + h-flip; evaluation every {SYNTHETIC['eval_every']} epochs.
+"""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    engine.add_common_args(parser)
+    parser.add_argument("--representation", choices=("sai", "fs"), default="fs",
+                        help="sai: views from the 9x9 mosaic; fs: all-in-focus image + focal slices")
+    parser.add_argument("--views", type=int, default=5,
+                        help="inputs per sample incl. the center/all-in-focus image (sai: 1, 5, 9, 33 or 81; fs: 1..13)")
+    args = parser.parse_args(argv)
+    args.synthetic = args.synthetic or args.data_root is None
+    recipe = SYNTHETIC if args.synthetic else REAL
+    for key in ("variant", "size", "epochs", "batch_size", "lr", "eval_every"):
+        if getattr(args, key) is None:
+            setattr(args, key, recipe[key])
+    if args.synthetic and args.num_samples is None:
+        args.num_samples = SYNTHETIC["num_samples"]
+    if args.out is None:
+        args.out = Path("runs") / f"lfx_dutlf_{args.representation}{'_syn' if args.synthetic else ''}"
+    for name in ("epochs", "batch_size", "eval_every", "num_samples", "views"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    return args
+
+
+class NativeMasks(Dataset):
+    """Adds ``mask_native`` (H0, W0) uint8 0/255, the GT file as stored, to each sample of a DUTLF-V2 set
+    whose views (and ``mask``) may be resized: SOD metrics are computed at the GT's native size."""
+
+    def __init__(self, dataset: DUTLFV2) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = self.dataset[index]
+        path = self.dataset.dirs["masks"] / f"{sample['name']}.png"
+        return {**sample, "mask_native": torch.from_numpy(read_gray(path))}
+
+
+class SODTask(engine.Task):
+    """BCE + IoU loss on the saliency logit; SOD metrics at the GT's native size (best.pt: lowest MAE)."""
+
+    monitor = "MAE"
+    higher_is_better = False
+
+    def __init__(self, num_figures: int = 4) -> None:
+        self.num_figures = num_figures
+        self.chance: dict[str, float] | None = None
+
+    def loss(self, logits: Tensor, batch: dict[str, Any]) -> Tensor:
+        target = batch["mask"].unsqueeze(1).to(logits.dtype)
+        bce = F.binary_cross_entropy_with_logits(logits, target)
+        prob = logits.sigmoid()
+        inter = (prob * target).sum(dim=(2, 3))
+        union = (prob + target - prob * target).sum(dim=(2, 3))
+        iou = 1 - (inter + 1) / (union + 1)  # +1: an empty mask predicted empty costs nothing
+        return bce + iou.mean()
+
+    @torch.no_grad()
+    def evaluate(self, model: nn.Module, loader: DataLoader, runtime: engine.Runtime) -> dict[str, Any]:
+        model.eval()
+        metrics, baseline = SODMetrics(), SODMetrics()
+        for batch in loader:
+            with runtime.autocast():
+                logits = model(batch["views"].to(runtime.device)).logits
+            for logit, gt in zip(logits.float(), batch["mask_native"]):
+                metrics.update(prepare_sod_prediction(logit, tuple(gt.shape)).cpu(), gt)
+                baseline.update(torch.zeros(gt.shape), gt)  # "nothing is salient"
+        result = metrics.all_reduce().compute()
+        if self.chance is None:
+            base = baseline.all_reduce().compute()
+            self.chance = {"chance_MAE": base["MAE"], "chance_Sm": base["Sm"], "chance_maxF": base["maxF"]}
+        return result
+
+    @torch.no_grad()
+    def save_figures(self, model: nn.Module, dataset: Dataset, out_dir: Path, tag: str) -> list[Path]:
+        model.eval()
+        device = next(model.parameters()).device
+        samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
+        preds = [model(s["views"][None].to(device)).logits[0, 0].sigmoid().cpu().numpy() for s in samples]
+        paths = [save_prediction_figure(out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples],
+                                        [s["mask"].numpy() for s in samples], preds, task="sod",
+                                        names=[s["name"] for s in samples])]
+        markers = model.angular_markers(samples[0]["views"][None].to(device)) if hasattr(model, "angular_markers") else []
+        if any(m is not None for m in markers):
+            per_sample = [None if m is None else m[0] for m in markers]
+            paths.append(save_marker_figure(out_dir / f"markers_{tag}.png", per_sample, samples[0]["views"][0]))
+        return paths
+
+
+def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[Dataset, Dataset, int]:
+    """Training and test sets (the test set with native-size masks) and the number of views."""
+    size = tuple(args.size)
+    if args.synthetic:
+        n_test = max(4, args.num_samples // 4)
+        root = engine.synthetic_root(args, runtime, "dutlf", {"train": args.num_samples, "test": n_test}, size,
+                                     lambda r, splits, sz, seed: write_dutlf(r, splits, size=sz, seed=seed))
+        # zoom 1-1.5x, crop back to the rendered size, h-flip (against memorising the few scenes)
+        train_tf = RandomScaleCropFlip(scale=(1.0, 1.5), crop=size, label_fill=0)
+    else:
+        root = args.data_root
+        train_tf = RandomScaleCropFlip(scale=(1.0, 1.5), crop=size, label_fill=0)
+    common = {"representation": args.representation, "views": args.views, "size": size}
+    train = DUTLFV2(root, "train", transform=train_tf, **common)
+    test = DUTLFV2(root, "test", **common)
+    return train, NativeMasks(test), args.views
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    torch.set_num_threads(1)  # small shared machines
+    args = parse_args(argv)
+    runtime = engine.setup_runtime(args.device, args.amp)
+    train_set, test_set, num_views = build_datasets(args, runtime)
+    if args.warmup is None:
+        args.warmup = (SYNTHETIC["warmup"] if args.synthetic
+                       else REAL["warmup_epochs"] * max(1, len(train_set) // runtime.world_size // args.batch_size))
+    random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    model = engine.build_model(args, "sod", num_views=num_views, num_classes=None)
+    if runtime.is_main:
+        params = sum(p.numel() for p in model.parameters())
+        print(f"{args.model} MiT-{args.variant}, {args.representation} with {num_views} inputs, "
+              f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(test_set)} test samples; "
+              f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
+    task = SODTask(args.num_figures)
+    result = engine.fit(args, model, train_set, test_set, task, runtime)
+    if runtime.is_main:
+        print(engine.report(result, METRIC_KEYS, task.chance))
+    if runtime.distributed:
+        torch.distributed.destroy_process_group()
+    return result
+
+
+if __name__ == "__main__":
+    main()

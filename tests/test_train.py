@@ -1,0 +1,142 @@
+"""The training scripts end to end on tiny synthetic light fields: resume, checkpoints, metrics, figures,
+the NaN guard, both SOD representations and a two-process torchrun (gloo) run."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import train_lfx_dutlf
+import train_lfx_urbanlf
+from lfx.engine import NonFiniteLossError, build_optimizer, warmup_poly
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+# 6 training samples at batch 2: 3 steps per epoch, so a 2-step run stops mid-epoch.
+TINY = ["--size", "32", "32", "--num-samples", "6", "--batch-size", "2", "--epochs", "2", "--num-figures", "1"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("data")
+
+
+def seg(out: Path, cache: Path, *extra: str) -> dict:
+    return train_lfx_urbanlf.main([*TINY, "--out", str(out), "--data-cache", str(cache), *extra])
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, cache):
+    seg(tmp_path / "full", cache, "--max-steps", "4")
+    seg(tmp_path / "split", cache, "--max-steps", "2")
+    first = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert (first["step"], first["epoch"], first["epoch_step"]) == (2, 0, 2)
+    seg(tmp_path / "split", cache, "--max-steps", "4", "--resume")
+
+    full = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert (resumed["step"], resumed["epoch"], resumed["epoch_step"]) == (4, 1, 1)
+    assert resumed["scheduler"]["last_epoch"] == 4
+    for name, value in full["model"].items():  # bitwise on CPU: same data order, dropout and flips
+        assert torch.equal(value, resumed["model"][name]), name
+    steps = {s["step"] for s in resumed["optimizer"]["state"].values()}
+    assert steps == {torch.tensor(4.0)} or all(float(s) == 4 for s in steps)
+    for key, state in full["optimizer"]["state"].items():
+        assert torch.equal(state["exp_avg"], resumed["optimizer"]["state"][key]["exp_avg"])
+    # the partial run differs from the full one, so the comparison above can fail
+    assert any(not torch.equal(v, first["model"][k]) for k, v in full["model"].items())
+
+
+def test_checkpoints_metrics_and_figures(tmp_path, cache):
+    seg(tmp_path, cache, "--max-steps", "3")  # one full epoch: evaluated, best.pt written
+    for name in ("last.pt", "best.pt"):
+        ckpt = torch.load(tmp_path / name, weights_only=True)
+        assert {"model", "optimizer", "scheduler", "scaler", "rng", "epoch", "step", "config"} <= set(ckpt)
+        assert isinstance(ckpt["rng"]["torch"], torch.Tensor)
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert records and {"mIoU", "mAcc", "Acc", "train_loss", "gammas"} <= set(records[-1])
+    assert 0 <= records[-1]["mIoU"] <= 100
+    assert len(records[-1]["gammas"]) == 4 and all(isinstance(g, float) for g in records[-1]["gammas"])
+    pngs = sorted((tmp_path / "figures").glob("*.png"))
+    assert {p.name.split("_")[0] for p in pngs} == {"predictions", "markers"}
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_nan_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path, cache, monkeypatch):
+    seg(tmp_path, cache, "--max-steps", "2")
+    before = digest(tmp_path / "last.pt")
+    monkeypatch.setattr(train_lfx_urbanlf.SegTask, "loss", lambda self, logits, batch: logits.sum() * float("nan"))
+    with pytest.raises(NonFiniteLossError, match=r"step 3 \(epoch 1"):
+        seg(tmp_path, cache, "--max-steps", "4", "--resume")
+    assert digest(tmp_path / "last.pt") == before
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 2
+
+
+def test_resume_refuses_a_different_run(tmp_path, cache):
+    seg(tmp_path, cache, "--max-steps", "1")
+    with pytest.raises(ValueError, match="lr"):
+        seg(tmp_path, cache, "--max-steps", "2", "--resume", "--lr", "0.5")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        seg(tmp_path / "empty", cache, "--resume")
+
+
+@pytest.mark.parametrize("representation", ["sai", "fs"])
+def test_sod_script_runs(tmp_path, cache, representation):
+    result = train_lfx_dutlf.main([*TINY, "--max-steps", "1", "--representation", representation,
+                                   "--out", str(tmp_path), "--data-cache", str(cache)])
+    assert {"MAE", "Sm", "maxE", "meanE", "adpE", "maxF", "meanF", "adpF"} <= set(result["metrics"])
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ckpt["config"]["representation"] == representation
+    assert (tmp_path / "metrics.jsonl").is_file()
+
+
+def test_optimizer_groups_and_schedule():
+    model = train_lfx_urbanlf.engine.build_model(
+        train_lfx_urbanlf.parse_args(["--gamma-lr-mult", "10"]), "seg", num_views=3, num_classes=3)
+    opt = build_optimizer(model, lr=1e-3, weight_decay=0.01, gamma_lr_mult=10)
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert all(p.ndim <= 1 for p in groups["no_decay"]["params"]) and groups["no_decay"]["weight_decay"] == 0
+    assert all(p.ndim >= 2 for p in groups["decay"]["params"]) and groups["decay"]["weight_decay"] == 0.01
+    assert len(groups["gamma"]["params"]) == 4 and groups["gamma"]["lr"] == pytest.approx(1e-2)
+    assert warmup_poly(0, total=100, warmup=10) == pytest.approx(1e-6)
+    assert warmup_poly(10, total=100, warmup=10) == pytest.approx(0.9**0.9)
+    assert warmup_poly(100, total=100, warmup=10) == 0.0
+
+
+@pytest.mark.parametrize("script", ["train_lfx_urbanlf.py", "train_lfx_dutlf.py"])
+def test_help(script):
+    out = subprocess.run([sys.executable, str(EXAMPLES / script), "--help"], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    for flag in ("--data-root", "--synthetic", "--variant", "--views", "--epochs", "--batch-size", "--lr", "--out",
+                 "--resume", "--amp", "--device", "--seed", "--workers", "--model", "--gamma-init",
+                 "--gamma-lr-mult", "--reg-weight", "--max-steps", "--num-samples", "--size"):
+        assert flag in out, flag
+    assert "synthetic" in out and "recipes" in out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_torchrun_two_processes_gloo(tmp_path, cache):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
+           str(EXAMPLES / "train_lfx_urbanlf.py"), "--size", "32", "32", "--num-samples", "8", "--batch-size", "2",
+           "--epochs", "1", "--max-steps", "2", "--num-figures", "1", "--device", "cpu",
+           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)
+    assert ckpt["config"]["world_size"] == 2 and ckpt["step"] == 2
+    assert "mIoU" in json.loads((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
