@@ -163,8 +163,9 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    torch.set_num_threads(1)  # small shared machines
     args = parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, test_set, num_views = build_datasets(args, runtime)
     if args.warmup is None:

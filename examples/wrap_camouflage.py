@@ -4,13 +4,17 @@ In ``lfx.synthetic``'s camouflage scenes every layer shows one shared texture, s
 alone carries nothing about the objects; only parallax between views reveals them. The same backbone
 (timm ``pvt_v2_b0``, random init, trained from scratch) and the same light decoder are trained twice:
 on the center view alone, and wrapped with ``fopasm.wrap`` (5 views: the center and its 4 cross
-neighbours of a 3x3 grid, ``aux_path="downsample"``, the default zero-initialised fusion) with the
+neighbours of a 3x3 grid, ``aux_path="shared"`` by default, the default zero-initialised fusion) with the
 decoder on ``.center``. Reported: foreground IoU on held-out scenes (intersection and union summed
 over the test set, threshold 0.5).
 
 Run from the repository root::
 
     python examples/wrap_camouflage.py --seeds 0 1 --steps 300
+
+The scenes use a stronger depth contrast than the renderer's default (objects 3-4.5 px/view in front of
+a background at +0.5-1 px/view, see ``--disparity-gap``): at the renderer's default (1.5-2.5 px/view,
+background sign random) neither model learns the task within a few CPU minutes.
 """
 
 from __future__ import annotations
@@ -36,12 +40,12 @@ from fopasm.wrap import wrap
 CROSS = [(1, 1), (0, 1), (2, 1), (1, 0), (1, 2)]  # center first, then its 4 neighbours in a 3x3 grid
 
 
-def make_data(n: int, seed: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+def make_data(n: int, seed: int, size: int, **scene: object) -> tuple[torch.Tensor, torch.Tensor]:
     """``n`` camouflage scenes: views (n, 5, 3, size, size) and foreground masks (n, 1, size, size)."""
     rng = np.random.default_rng(seed)
     views, masks = [], []
     for _ in range(n):
-        lf = render(sample_scene(rng, (size, size), camouflage=True), angular=(3, 3))
+        lf = render(sample_scene(rng, (size, size), camouflage=True, **scene), angular=(3, 3))
         views.append(torch.stack([lf.views[u, v] for u, v in CROSS]))
         masks.append(lf.mask[None].float())
     return torch.stack(views), torch.stack(masks)
@@ -137,17 +141,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--fusion", default="light", help="light, full, none (fopasm.wrap) or mean (diagnostic)")
-    parser.add_argument("--aux-path", default="downsample", choices=["downsample", "shared"])
+    parser.add_argument("--aux-path", default="shared", choices=["downsample", "shared"])
     parser.add_argument("--kinds", nargs="+", default=["center-only", "wrapped"])
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--train", type=int, default=256)
     parser.add_argument("--test", type=int, default=64)
+    parser.add_argument("--disparity-gap", type=float, nargs=2, default=(3.0, 4.5),
+                        help="how much nearer the objects are than the background, px/view (renderer default 1.5 2.5)")
+    parser.add_argument("--background-disparity", type=float, nargs=2, default=(0.5, 1.0),
+                        help="|disparity| of the background, px/view (renderer default 1.0 1.5)")
+    parser.add_argument("--background-sign", type=float, default=1.0,
+                        help="+1 or -1 fixes the background's sign; 0 draws it at random (renderer default)")
     args = parser.parse_args(argv)
+    scene = {"disparity_gap": tuple(args.disparity_gap), "background_disparity": tuple(args.background_disparity),
+             "background_sign": args.background_sign or None}
     torch.set_num_threads(1)
     results = []
     for seed in args.seeds:
         # scenes depend on the seed too: a different training set and test set per seed
-        data = make_data(args.train, 1000 + seed, args.size), make_data(args.test, 2000 + seed, args.size)
+        data = (make_data(args.train, 1000 + seed, args.size, **scene),
+                make_data(args.test, 2000 + seed, args.size, **scene))
         fg = float(data[1][1].mean())
         for kind in args.kinds:
             r = run(kind, seed, data, args) | {"test_foreground_fraction": round(fg, 3)}

@@ -244,3 +244,14 @@ def test_cli_writes_a_set(tmp_path):
     assert (out / "train" / "Image1" / "5_5.png").is_file() and (
         out / "val" / "Image1" / "5_5_label.npy"
     ).is_file()
+
+
+def test_background_sign_fixes_the_sign_and_keeps_the_other_draws():
+    free = [sample_scene(np.random.default_rng(s), (32, 32)) for s in range(6)]
+    fixed = [sample_scene(np.random.default_rng(s), (32, 32), background_sign=1) for s in range(6)]
+    for a, b in zip(free, fixed):
+        assert b.layers[0].disparity > 0
+        assert abs(a.layers[0].disparity) == b.layers[0].disparity  # same magnitude: the same draws
+        assert all(obj.disparity > b.layers[0].disparity for obj in b.layers[1:])
+    with pytest.raises(ValueError, match="background_sign"):
+        sample_scene(np.random.default_rng(0), (32, 32), background_sign=2)

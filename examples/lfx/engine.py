@@ -107,6 +107,8 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                    help="continue from CKPT (bare --resume: <out>/last.pt)")
     g.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (under torchrun: LOCAL_RANK's GPU)")
     g.add_argument("--seed", type=int, default=0, help="seed of initialisation, dropout and data order")
+    g.add_argument("--threads", type=int, default=1,
+                   help="CPU threads per process (default 1: stable on small shared machines; 0 = torch's default)")
     g.add_argument("--eval-every", type=int, default=None, help="evaluate every N epochs (and after the last step)")
     g.add_argument("--num-figures", type=int, default=4, help="validation samples drawn in the prediction figure")
 

@@ -144,6 +144,7 @@ def sample_scene(
     area: tuple[float, float] = (0.12, 0.30),
     background_disparity: tuple[float, float] = (1.0, 1.5),
     disparity_gap: tuple[float, float] = (1.5, 2.5),
+    background_sign: float | None = None,
 ) -> Scene:
     """Draw a random layered scene.
 
@@ -155,6 +156,7 @@ def sample_scene(
         num_objects: inclusive range of the number of objects.
         area: range of the fraction of the image the objects cover together (before occlusion).
         background_disparity: range of ``|d|`` of the background; its sign is random.
+        background_sign: +1 or -1 to fix the background's sign (the objects are always nearer).
         disparity_gap: range of how much nearer (larger ``d``) each object is than the background.
 
     Returns:
@@ -163,7 +165,12 @@ def sample_scene(
     if num_types < 1 or num_objects[0] < 1 or num_objects[0] > num_objects[1]:
         raise ValueError(f"need num_types >= 1 and 1 <= min <= max objects, got {num_types=}, {num_objects=}")
     h, w = size
-    d_bg = float(rng.choice([-1.0, 1.0]) * rng.uniform(*background_disparity))
+    sign = float(rng.choice([-1.0, 1.0]))  # drawn even when fixed, so the other draws stay the same
+    if background_sign is not None:
+        if background_sign not in (-1, 1):
+            raise ValueError(f"background_sign must be +1, -1 or None, got {background_sign!r}")
+        sign = float(background_sign)
+    d_bg = sign * float(rng.uniform(*background_disparity))
     n = int(rng.integers(num_objects[0], num_objects[1] + 1))
     d_obj = np.sort(d_bg + rng.uniform(*disparity_gap, size=n))  # back to front
     reach = max(abs(d_bg), *np.abs(d_obj)) * max(ANGULAR[0] // 2, ANGULAR[1] // 2)
