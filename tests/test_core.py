@@ -319,3 +319,11 @@ def test_extra_repr_and_public_api():
     assert fopasm.__all__ == sorted(fopasm.__all__)
     for name in fopasm.__all__:
         assert hasattr(fopasm, name)
+
+
+def test_low_pass_is_a_same_size_average_of_the_difference():
+    center, aux = randn(0, 1, 4, 5, 6), randn(1, 1, 2, 4, 5, 6)
+    d = F.avg_pool2d((aux - center.unsqueeze(1))[0], 3, 1, 1, count_include_pad=False)[None]
+    want = d.mean(2, keepdim=True) + 0.07 * torch.logsumexp(d / 0.07, 2, keepdim=True)
+    torch.testing.assert_close(angular_marker(center, aux, lowpass=3), want)
+    assert not torch.allclose(angular_marker(center, aux), want)

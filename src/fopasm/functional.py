@@ -12,7 +12,7 @@ from torch import Tensor
 
 from ._errors import FoPASMError
 
-__all__ = ["angular_marker", "check_kernel", "check_views", "lowpass", "subspace_loss"]
+__all__ = ["angular_marker", "avg_lowpass", "check_kernel", "check_views", "subspace_loss"]
 
 _MERGES = ("add", "cat")
 _EXP_FLOOR = -80.0  # exp(-80) = 1.8e-35 is still a normal float32
@@ -51,7 +51,7 @@ def check_kernel(kernel_size: int, name: str) -> None:
         raise FoPASMError(f"{name} must be 0 (off) or an odd kernel size >= 1, got {name}={kernel_size!r}")
 
 
-def lowpass(x: Tensor, kernel_size: int) -> Tensor:
+def avg_lowpass(x: Tensor, kernel_size: int) -> Tensor:
     """Average pooling with stride 1 and the same output size over the last two dims (``k <= 1``: identity).
 
     Borders average only the pixels inside the image (``count_include_pad=False``).
@@ -71,7 +71,7 @@ def angular_marker(
     *,
     tau: float = 0.07,
     merge: str = "add",
-    lowpass_kernel: int = 0,
+    lowpass: int = 0,
     mean_pool: bool = True,
     lse_pool: bool = True,
 ) -> Tensor:
@@ -91,7 +91,7 @@ def angular_marker(
         aux: ``(b, a, c, h, w)`` auxiliary-view features X_2..X_S; ``a`` may be 0.
         tau: temperature of the log-sum-exp pooling, > 0.
         merge: ``"add"`` or ``"cat"``; ignored when only one pooling is on.
-        lowpass_kernel: odd kernel of the average-pooling low-pass on ``D_s``; 0 or 1 is off.
+        lowpass: odd kernel of the average-pooling low-pass on ``D_s``; 0 or 1 is off.
         mean_pool: include ``A_s`` ("Ch.P" in the marker ablation).
         lse_pool: include ``P_s`` ("So.P" in the marker ablation).
 
@@ -107,12 +107,12 @@ def angular_marker(
         raise FoPASMError(f"tau must be > 0, got tau={tau}")
     if merge not in _MERGES:
         raise FoPASMError(f"merge must be one of {_MERGES}, got merge={merge!r}")
-    check_kernel(lowpass_kernel, "lowpass_kernel")
+    check_kernel(lowpass, "lowpass")
     if not (mean_pool or lse_pool):
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
     # expand_as: the same values as broadcasting, but a faster elementwise kernel on CPU.
-    d = lowpass(aux - center.unsqueeze(1).expand_as(aux), lowpass_kernel)
+    d = avg_lowpass(aux - center.unsqueeze(1).expand_as(aux), lowpass)
     parts = []
     if mean_pool:
         parts.append(d.mean(dim=2, keepdim=True))

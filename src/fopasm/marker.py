@@ -95,7 +95,7 @@ class FoPMarker(nn.Module):
 
     def angular_marker(self, center: Tensor, aux: Tensor) -> Tensor:
         """Phi_s for every auxiliary view: ``(b, a, 1 or 2, h, w)`` (what the paper's Fig. 2 shows)."""
-        return angular_marker(center, aux, tau=self.tau, merge=self.merge, lowpass_kernel=self.lowpass,
+        return angular_marker(center, aux, tau=self.tau, merge=self.merge, lowpass=self.lowpass,
                               mean_pool=self.mean_pool, lse_pool=self.lse_pool)
 
     def forward(self, center: Tensor, aux: Tensor) -> Tensor:

@@ -16,7 +16,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
-from .functional import check_kernel, check_views, lowpass, subspace_loss
+from .functional import avg_lowpass, check_kernel, check_views, subspace_loss
 
 __all__ = ["ManifoldSubspace", "SubspaceOutput", "SubspaceRegularization"]
 
@@ -99,12 +99,12 @@ class ManifoldSubspace(nn.Module):
         if residuals.shape != aux.shape:
             raise FoPASMError(f"residuals {tuple(residuals.shape)} must have the shape of aux {tuple(aux.shape)}")
         if not self.project:
-            r_aux = lowpass(self.drop(residuals), self.lowpass)
+            r_aux = avg_lowpass(self.drop(residuals), self.lowpass)
             return SubspaceOutput(center, torch.addcmul(aux, self.gamma, r_aux), residuals, residuals)
         r_star = torch.cat([center.unsqueeze(1), residuals], dim=1)
         r_proj = self.up(self.down(rearrange(r_star, "b s c h w -> (b s) c h w")))
         r_proj = rearrange(r_proj, "(b s) c h w -> b s c h w", b=r_star.shape[0])
-        r_tilde = lowpass(self.drop(r_proj), self.lowpass)
+        r_tilde = avg_lowpass(self.drop(r_proj), self.lowpass)
         # addcmul: X + gamma * r in one pass over the views (gamma is a 0-dim parameter).
         return SubspaceOutput(torch.addcmul(center, self.gamma, r_tilde[:, 0]),
                               torch.addcmul(aux, self.gamma, r_tilde[:, 1:]), r_star, r_proj)
