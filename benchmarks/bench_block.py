@@ -44,6 +44,18 @@ def literal_fopasm(block: FoPASM, center: torch.Tensor, aux: torch.Tensor):
     return outputs[0], torch.stack(outputs[1:], dim=1), loss
 
 
+def profile_table(fn, rows: int = 8) -> str:
+    """Where the time of ``fn()`` goes: the top operators by self CPU time, as a markdown table."""
+    fn()
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        fn()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    return markdown_table(["operator", "calls", "self ms", "share"],
+                          [[e.key, e.count, f"{e.self_cpu_time_total / 1e3:.2f}", f"{e.self_cpu_time_total / total:.0%}"]
+                           for e in events[:rows]])
+
+
 def train_step(fn, center, aux) -> None:
     out = fn(center, aux)
     (out[0].mean() + out[1].mean() + out[2]).backward()
@@ -54,6 +66,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--views", type=int, default=5, help="S, the center included")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile(block, fullgraph=True) (inductor) in inference")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -67,8 +81,12 @@ def main() -> None:
         with torch.no_grad():
             ours, ref = block(center, aux), literal_fopasm(block, center, aux)
             err = max((a - b).abs().max().item() for a, b in zip(ours, ref))
-            infer = time_alternating({"fopasm": partial(block, center, aux),
-                                      "literal": partial(literal_fopasm, block, center, aux)}, repeats=args.repeats)
+            candidates = {"fopasm": partial(block, center, aux), "literal": partial(literal_fopasm, block, center, aux)}
+            if args.compile:
+                compiled = torch.compile(block, fullgraph=True)
+                torch.testing.assert_close(compiled(center, aux)[0], ours[0])
+                candidates["compiled"] = partial(compiled, center, aux)
+            infer = time_alternating(candidates, repeats=args.repeats)
         block.train()
         block.subspace.drop.p = 0.0  # keep the two paths comparable (dropout draws differ otherwise)
         c_req, a_req = center.clone().requires_grad_(), aux.clone().requires_grad_()
@@ -82,13 +100,23 @@ def main() -> None:
         rows.append([f"{c}x{h}x{w}", f"{infer['fopasm']['median'] * 1e3:.2f}", f"{infer['literal']['median'] * 1e3:.2f}",
                      f"{r_inf:.2f}x", f"{train['fopasm']['median'] * 1e3:.2f}", f"{train['literal']['median'] * 1e3:.2f}",
                      f"{r_tr:.2f}x", f"{err:.1e}"])
+        if args.compile:
+            rows[-1].insert(4, f"{infer['literal']['median'] / infer['compiled']['median']:.2f}x")
         data["stages"].append({"shape": (c, h, w), "inference": infer, "train": train, "max_abs_diff": err})
+        if (c, h, w) == STAGES[0]:
+            block.eval()
+            with torch.no_grad():
+                profiles = {"fopasm": profile_table(partial(block, center, aux)),
+                            "literal": profile_table(partial(literal_fopasm, block, center, aux))}
         print(rows[-1], flush=True)
     md = (f"# FoP-ASM block vs the literal per-view equations\n\n{args.views} views (the center and "
           f"{args.views - 1} auxiliary), batch 1, {args.threads} thread(s), medians of {args.repeats} alternating "
           f"runs after 2 warm-up runs. Ratio = literal / fopasm (above 1: fopasm is faster).\n\n"
-          + markdown_table(["stage C x H x W", "fopasm fwd ms", "literal fwd ms", "fwd ratio", "fopasm fwd+bwd ms",
-                            "literal fwd+bwd ms", "fwd+bwd ratio", "max |diff|"], rows)
+          + markdown_table(["stage C x H x W", "fopasm fwd ms", "literal fwd ms", "fwd ratio"]
+                           + (["fwd ratio, fopasm compiled"] if args.compile else [])
+                           + ["fopasm fwd+bwd ms", "literal fwd+bwd ms", "fwd+bwd ratio", "max |diff|"], rows)
+          + f"\n\n## Where the time goes (stage 1, {STAGES[0][0]}x{STAGES[0][1]}x{STAGES[0][2]}, inference)\n\n"
+          + "fopasm:\n\n" + profiles["fopasm"] + "\n\nliteral:\n\n" + profiles["literal"]
           + f"\n\nMachine: `{data['machine']}`\n")
     print(write_results("block_vs_literal", md, data))
 
