@@ -140,3 +140,11 @@ def test_torchrun_two_processes_gloo(tmp_path, cache):
     ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)
     assert ckpt["config"]["world_size"] == 2 and ckpt["step"] == 2
     assert "mIoU" in json.loads((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
+
+
+def test_bf16_autocast_trains_without_nans(tmp_path, cache):
+    seg(tmp_path, cache, "--max-steps", "3", "--amp", "bf16")
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert all(torch.isfinite(torch.tensor(r["train_loss"])) for r in records)
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ckpt["step"] == 3 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
