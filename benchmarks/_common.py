@@ -46,7 +46,8 @@ def sync(device: torch.device) -> None:
 
 def time_alternating(fns: dict[str, Callable[[], object]], *, repeats: int = 5, warmup: int = 2,
                      device: torch.device | None = None) -> dict[str, dict]:
-    """Run the candidates in turn (a, b, a, b, ...) so machine noise hits all of them alike.
+    """Run the candidates in turn, rotating the order each round (a, b, c; b, c, a; ...), so machine
+    noise and cache state hit all of them alike.
 
     Returns per name the median, min and all timings in seconds.
     """
@@ -55,8 +56,10 @@ def time_alternating(fns: dict[str, Callable[[], object]], *, repeats: int = 5, 
         for fn in fns.values():
             fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    names = list(fns)
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            fn = fns[name]
             sync(device)
             t0 = time.perf_counter()
             fn()

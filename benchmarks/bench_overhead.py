@@ -131,7 +131,7 @@ def main() -> None:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])
     for mode in ("forward", "train_step"):
-        rows.append([f"peak memory, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
+        rows.append([f"peak memory above weights and state, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
                      f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])
     info = machine(args.threads)
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"

@@ -49,6 +49,8 @@ EPILOG = f"""recipes (flags left unset take these):
   synthetic (no --data-root, or --synthetic): {SYNTHETIC['num_samples']} training + {SYNTHETIC['num_samples'] // 4} test camouflage scenes at
     {SYNTHETIC['size'][0]}x{SYNTHETIC['size'][1]}, MiT-{SYNTHETIC['variant']} from random init, batch {SYNTHETIC['batch_size']}, {SYNTHETIC['epochs']} epochs, AdamW lr {SYNTHETIC['lr']},
     warm-up {SYNTHETIC['warmup']} steps then poly 0.9, zoom 1-1.5x + crop + h-flip; evaluation every {SYNTHETIC['eval_every']} epochs.
+  DUTLF-V2 has no validation split: evaluation runs on Test, and best.pt is the lowest test MAE seen, so
+  it is selected on the test set; report the last epoch's numbers (last.pt) for an unbiased test score.
 """
 
 
@@ -120,7 +122,8 @@ class SODTask(engine.Task):
             with runtime.autocast():
                 logits = model(batch["views"].to(runtime.device)).logits
             for logit, gt in zip(logits.float(), batch["mask_native"]):
-                metrics.update(prepare_sod_prediction(logit, tuple(gt.shape)).cpu(), gt)
+                # uint8 like a saved saliency PNG, which is what the reference (pysodmetrics) scores
+                metrics.update(prepare_sod_prediction(logit, tuple(gt.shape), as_uint8=True).cpu(), gt)
                 baseline.update(torch.zeros(gt.shape), gt)  # "nothing is salient"
         result = metrics.all_reduce().compute()
         if self.chance is None:

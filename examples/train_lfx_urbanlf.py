@@ -158,7 +158,8 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
         size = tuple(args.size)
         root = engine.synthetic_root(
             args, runtime, "urbanlf", {"train": args.num_samples, "val": n_val}, size,
-            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, num_types=SYN_TYPES))
+            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, num_types=SYN_TYPES),
+            tag=f"types{SYN_TYPES}")
         num_classes = 1 + SYN_TYPES
         # zoom 1-1.5x, crop back to the rendered size and h-flip: without it the model memorises the
         # training scenes' textures and stays at chance on new ones

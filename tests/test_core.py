@@ -290,8 +290,8 @@ def test_dtype_error():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(tau=0.0), "tau must be > 0"),
-        (dict(tau=-1.0), "tau must be > 0"),
+        (dict(tau=0.0), "tau must be a number > 0"),
+        (dict(tau=-1.0), "tau must be a number > 0"),
         (dict(merge="mul"), "merge must be"),
         (dict(mean_pool=False, lse_pool=False), "pooling"),
         (dict(marker_lowpass=4), "odd kernel"),
@@ -327,3 +327,27 @@ def test_low_pass_is_a_same_size_average_of_the_difference():
     want = d.mean(2, keepdim=True) + 0.07 * torch.logsumexp(d / 0.07, 2, keepdim=True)
     torch.testing.assert_close(angular_marker(center, aux, lowpass=3), want)
     assert not torch.allclose(angular_marker(center, aux), want)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(merge="sum", marker=False), "merge must be"),
+        (dict(tau=-1.0, marker=False), "tau must be"),
+        (dict(reg_weight=-1.0, regularization=False), "lambda"),
+        (dict(drop="x"), "drop must be"),
+        (dict(marker_lowpass=True), "odd kernel"),
+        (dict(gamma_init="0"), "gamma_init must be"),
+    ],
+)
+def test_options_of_switched_off_parts_are_checked_too(kwargs, match):
+    with pytest.raises(FoPASMError, match=match):
+        FoPASM(8, **kwargs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_reg_loss_dtype_does_not_depend_on_the_switch(dtype):
+    x, y = torch.randn(1, 8, 3, 3, dtype=dtype), torch.randn(1, 2, 8, 3, 3, dtype=dtype)
+    on = FoPASM(8, dtype=dtype)(x, y).reg_loss
+    off = FoPASM(8, regularization=False, dtype=dtype)(x, y).reg_loss
+    assert on.dtype == off.dtype

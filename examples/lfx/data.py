@@ -478,7 +478,7 @@ class DUTLFV2(Dataset):
         aux_norm: ``"imagenet"`` or ``"unit"`` (see ``UrbanLF``).
         augment: use ``RandomScaleCropFlip(scale=(1.0, 1.5), label_fill=0)`` (no padding, masks stay 0/1).
 
-    Sample: ``views`` (S, 3, H, W) float32; ``mask`` (H, W) float32 in {0, 1} (GT > 127);
+    Sample: ``views`` (S, 3, H, W) float32; ``mask`` (H, W) float32 in {0, 1} (GT > 128, as pysodmetrics binarises);
     ``representation``; ``name``; ``slices`` (fs) or ``coords`` (sai).
 
     Raises:
@@ -566,7 +566,7 @@ class DUTLFV2(Dataset):
                 )
             sample["coords"] = list(self.coords)
         views = views.float() / 255
-        mask_t = torch.from_numpy(mask > 127).float()
+        mask_t = torch.from_numpy(mask > 128).float()
         if self.size is not None and tuple(self.size) != hw:
             views = F.interpolate(
                 views, size=tuple(self.size), mode="bilinear", align_corners=False, antialias=True
@@ -669,7 +669,7 @@ def _verify_dutlf(root: Path, limit: int | None, problems: list[str]) -> None:
         print(
             f"  {split}: {len(names)} samples, images {', '.join(f'{h}x{w}' for h, w in sorted(sizes)) or '-'}, "
             f"{ok['focals']} focal stacks and {ok['array']} mosaics readable, mask values "
-            f"{'0/255' if binary else f'{len(mask_values)} distinct (binarised at > 127)'}"
+            f"{'0/255' if binary else f'{len(mask_values)} distinct (binarised at > 128)'}"
         )
 
 

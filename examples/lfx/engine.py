@@ -32,6 +32,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm.auto import tqdm
 
+from .synthetic import RENDER_VERSION
+
 __all__ = [
     "NonFiniteLossError",
     "ResumableSampler",
@@ -450,7 +452,7 @@ def fit(
                               persistent_workers=False)
     val_loader = DataLoader(val_set, batch_size=1, sampler=ShardSampler(len(val_set), runtime),
                             num_workers=args.workers, generator=torch.Generator())
-    iters = len(train_set) // runtime.world_size // args.batch_size
+    iters = len(sampler.base) // args.batch_size  # per rank: DistributedSampler pads to ceil(N / world)
     if iters == 0:
         raise ValueError(f"the training split has {len(train_set)} samples, fewer than --batch-size "
                          f"{args.batch_size} x {runtime.world_size} processes; lower --batch-size")
@@ -613,7 +615,7 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
 
 
 def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, splits: dict[str, int],
-                   size: tuple[int, int], writer: Any) -> Path:
+                   size: tuple[int, int], writer: Any, tag: str = "") -> Path:
     """A rendered synthetic set, cached under ``--data-cache`` (default ``<out>/../data``) by its parameters.
 
     Rank 0 renders into a temporary folder and renames it into place, so an interrupted render is never
@@ -624,13 +626,16 @@ def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, spli
         splits: samples per split.
         size: ``(H, W)`` of the views.
         writer: ``lfx.synthetic.write_urbanlf`` or ``write_dutlf``, called as ``writer(root, splits, size, seed)``.
+        tag: the writer's other settings (e.g. ``"types2"``), part of the cache key with the renderer's
+            ``RENDER_VERSION``, so a changed setting never reuses a stale set.
 
     Returns:
         The dataset root.
     """
     cache = Path(args.data_cache) if args.data_cache else Path(args.out).resolve().parent / "data"
     counts = "-".join(f"{k}{v}" for k, v in splits.items())
-    root = cache / f"{layout}-syn-{size[0]}x{size[1]}-{counts}-seed{args.data_seed}"
+    extra = f"-{tag}" if tag else ""
+    root = cache / f"{layout}-syn-v{RENDER_VERSION}-{size[0]}x{size[1]}-{counts}{extra}-seed{args.data_seed}"
     if runtime.is_main and not root.is_dir():
         cache.mkdir(parents=True, exist_ok=True)
         tmp = cache / f".{root.name}.{os.getpid()}.tmp"

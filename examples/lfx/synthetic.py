@@ -55,6 +55,8 @@ __all__ = [
 ]
 
 ANGULAR = (9, 9)  # both datasets are 9x9
+#: Bumped whenever the renderer's output changes, so cached sets keyed by it are re-rendered.
+RENDER_VERSION = 1
 
 
 @dataclass

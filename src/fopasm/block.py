@@ -13,7 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from .functional import check_views
-from .marker import FoPMarker
+from .marker import FoPMarker, check_marker_options
 from .subspace import ManifoldSubspace, SubspaceRegularization
 
 __all__ = ["FoPASM", "FoPASMOutput"]
@@ -93,6 +93,10 @@ class FoPASM(nn.Module):
         super().__init__()
         factory = {"device": device, "dtype": dtype}
         self.channels = channels
+        # Every option is checked, also those of the parts a switch turns off: a typo never passes silently.
+        check_marker_options(channels, embed_dim=embed_dim, hidden_dim=hidden_dim, tau=tau, merge=merge,
+                             mean_pool=mean_pool, lse_pool=lse_pool, lowpass=marker_lowpass)
+        reg = SubspaceRegularization(reg_weight)
         self.marker = (
             FoPMarker(channels, embed_dim=embed_dim, hidden_dim=hidden_dim, tau=tau, merge=merge,
                       mean_pool=mean_pool, lse_pool=lse_pool, lowpass=marker_lowpass, act_layer=act_layer,
@@ -101,7 +105,7 @@ class FoPASM(nn.Module):
         )
         self.subspace = ManifoldSubspace(channels, rank=rank, drop=drop, lowpass=residual_lowpass,
                                          gamma_init=gamma_init, project=manifold, bias=bias, **factory)
-        self.reg = SubspaceRegularization(reg_weight) if (regularization and manifold) else None
+        self.reg = reg if (regularization and manifold) else None
 
     @property
     def gamma(self) -> Tensor:
@@ -114,8 +118,8 @@ class FoPASM(nn.Module):
         check_views(center, aux, self.channels)
         residuals = aux if self.marker is None else self.marker(center, aux)
         out = self.subspace(center, aux, residuals)
-        if self.reg is None:
-            reg_loss = center.new_zeros((), dtype=torch.float32)
+        if self.reg is None:  # the dtype the loss has when on: float32, or float64 for float64 features
+            reg_loss = center.new_zeros((), dtype=torch.float64 if center.dtype == torch.float64 else torch.float32)
         else:
             reg_loss = self.reg(out.r_star, out.r_proj)
         return FoPASMOutput(out.center, out.aux, reg_loss)

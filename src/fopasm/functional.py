@@ -47,7 +47,8 @@ def check_views(center: Tensor, aux: Tensor, channels: int | None = None) -> Non
 
 def check_kernel(kernel_size: int, name: str) -> None:
     """A low-pass kernel is 0 (off), 1 (off) or an odd size, so the output keeps the input size."""
-    if not isinstance(kernel_size, int) or kernel_size < 0 or (kernel_size > 1 and kernel_size % 2 == 0):
+    if (not isinstance(kernel_size, int) or isinstance(kernel_size, bool) or kernel_size < 0
+            or (kernel_size > 1 and kernel_size % 2 == 0)):
         raise FoPASMError(f"{name} must be 0 (off) or an odd kernel size >= 1, got {name}={kernel_size!r}")
 
 
@@ -103,8 +104,8 @@ def angular_marker(
         >>> phi.shape
         torch.Size([2, 3, 1, 4, 4])
     """
-    if not tau > 0:
-        raise FoPASMError(f"tau must be > 0, got tau={tau}")
+    if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not tau > 0:
+        raise FoPASMError(f"tau must be a number > 0, got tau={tau!r}")
     if merge not in _MERGES:
         raise FoPASMError(f"merge must be one of {_MERGES}, got merge={merge!r}")
     check_kernel(lowpass, "lowpass")

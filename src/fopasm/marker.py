@@ -19,13 +19,37 @@ from torch import Tensor, nn
 from ._errors import FoPASMError
 from .functional import angular_marker, check_kernel, check_views
 
-__all__ = ["FoPMarker"]
+__all__ = ["FoPMarker", "check_marker_options"]
 
 
 def _add_optional(a: Tensor | None, b: Tensor | None) -> Tensor | None:
     if a is None:
         return b
     return a if b is None else a + b
+
+
+def _positive_int(value: object, name: str) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise FoPASMError(f"{name} must be a positive int, got {name}={value!r}")
+
+
+def check_marker_options(
+    channels: int, *, embed_dim: int, hidden_dim: int | None, tau: float, merge: str, mean_pool: bool,
+    lse_pool: bool, lowpass: int,
+) -> int:
+    """Validate the marker's options (also when a block is built without the marker); return ``hidden_dim``."""
+    _positive_int(channels, "channels")
+    _positive_int(embed_dim, "embed_dim")
+    hidden_dim = max(channels // 4, 1) if hidden_dim is None else hidden_dim
+    _positive_int(hidden_dim, "hidden_dim")
+    if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not tau > 0:
+        raise FoPASMError(f"tau must be a number > 0, got tau={tau!r}")
+    if merge not in ("add", "cat"):
+        raise FoPASMError(f"merge must be 'add' or 'cat', got merge={merge!r}")
+    if not (mean_pool or lse_pool):
+        raise FoPASMError("the marker needs a pooling: mean_pool and lse_pool cannot both be False")
+    check_kernel(lowpass, "lowpass")
+    return hidden_dim
 
 
 class FoPMarker(nn.Module):
@@ -71,19 +95,8 @@ class FoPMarker(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("channels", channels), ("embed_dim", embed_dim)):
-            if not isinstance(value, int) or value < 1:
-                raise FoPASMError(f"{name} must be a positive int, got {name}={value!r}")
-        hidden_dim = max(channels // 4, 1) if hidden_dim is None else hidden_dim
-        if not isinstance(hidden_dim, int) or hidden_dim < 1:
-            raise FoPASMError(f"hidden_dim must be a positive int, got hidden_dim={hidden_dim!r}")
-        if not tau > 0:
-            raise FoPASMError(f"tau must be > 0, got tau={tau!r}")
-        if merge not in ("add", "cat"):
-            raise FoPASMError(f"merge must be 'add' or 'cat', got merge={merge!r}")
-        if not (mean_pool or lse_pool):
-            raise FoPASMError("the marker needs a pooling: mean_pool and lse_pool cannot both be False")
-        check_kernel(lowpass, "lowpass")
+        hidden_dim = check_marker_options(channels, embed_dim=embed_dim, hidden_dim=hidden_dim, tau=tau, merge=merge,
+                                          mean_pool=mean_pool, lse_pool=lse_pool, lowpass=lowpass)
         self.channels, self.embed_dim, self.hidden_dim = channels, embed_dim, hidden_dim
         self.tau, self.merge, self.mean_pool, self.lse_pool, self.lowpass = tau, merge, mean_pool, lse_pool, lowpass
         marker_channels = 2 if (merge == "cat" and mean_pool and lse_pool) else 1

@@ -65,13 +65,15 @@ class ManifoldSubspace(nn.Module):
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(channels, int) or channels < 1:
+        if not isinstance(channels, int) or isinstance(channels, bool) or channels < 1:
             raise FoPASMError(f"channels must be a positive int, got channels={channels!r}")
         rank = max(channels // 16, 8) if rank is None else rank
-        if not isinstance(rank, int) or rank < 1:
+        if not isinstance(rank, int) or isinstance(rank, bool) or rank < 1:
             raise FoPASMError(f"rank must be a positive int, got rank={rank!r}")
-        if not 0.0 <= drop < 1.0:
-            raise FoPASMError(f"drop must be in [0, 1), got drop={drop!r}")
+        if isinstance(drop, bool) or not isinstance(drop, (int, float)) or not 0.0 <= drop < 1.0:
+            raise FoPASMError(f"drop must be a number in [0, 1), got drop={drop!r}")
+        if isinstance(gamma_init, bool) or not isinstance(gamma_init, (int, float)):
+            raise FoPASMError(f"gamma_init must be a number, got gamma_init={gamma_init!r}")
         check_kernel(lowpass, "lowpass")
         self.channels, self.rank, self.lowpass, self.project = channels, rank, lowpass, project
         factory = {"device": device, "dtype": dtype}
@@ -127,8 +129,8 @@ class SubspaceRegularization(nn.Module):
 
     def __init__(self, weight: float = 1.0) -> None:
         super().__init__()
-        if not weight >= 0:
-            raise FoPASMError(f"weight (lambda) must be >= 0, got weight={weight!r}")
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight >= 0:
+            raise FoPASMError(f"weight (lambda) must be a number >= 0, got weight={weight!r}")
         self.weight = float(weight)
 
     def forward(self, r_star: Tensor, r_proj: Tensor) -> Tensor:
