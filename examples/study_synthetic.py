@@ -5,7 +5,8 @@
 Every run is ``examples/train_lfx_dutlf.py`` on its synthetic default (the same rendered scenes for
 every run: ``--data-seed 0``), at one training budget; only ``--model``, ``--representation`` and
 ``--seed`` change. Runs go ``--jobs`` at a time, one thread each, and are skipped when their
-``metrics.jsonl`` already holds the final epoch (so an interrupted study resumes). The table (mean ±
+``metrics.jsonl`` already holds the final epoch (so an interrupted study resumes). Every finished run's
+``last.pt`` is then scored again on the test split with the current evaluation code. The table (mean ±
 half-range over seeds, with the all-background chance level and the learned gamma per stage) is written to
 ``<out>/study.md`` and printed.
 """
@@ -51,6 +52,26 @@ def run_one(rep: str, model: str, seed: int, args) -> tuple[str, str, int, dict]
     return rep, model, seed, record
 
 
+def reevaluate(rep: str, model: str, seed: int, args) -> dict:
+    """Score a finished run's ``last.pt`` on the test split with the current evaluation code, so every row
+    of the table comes from one protocol even when runs were made across code changes."""
+    import train_lfx_dutlf
+    from lfx import engine
+    from torch.utils.data import DataLoader
+
+    out = args.out / f"{rep}_{model}_s{seed}"
+    flags = train_lfx_dutlf.parse_args(["--synthetic", "--representation", rep, "--model", model, "--seed", str(seed),
+                                        "--data-seed", "0", "--epochs", str(args.epochs), "--out", str(out),
+                                        "--data-cache", str(args.out / "data"), *args.extra])
+    runtime = engine.setup_runtime("cpu")
+    _, test, views = train_lfx_dutlf.build_datasets(flags, runtime)
+    net = engine.build_model(flags, "sod", num_views=views, num_classes=None)
+    net.load_state_dict(engine.load_checkpoint(out / "last.pt", runtime.device)["model"])
+    task = train_lfx_dutlf.SODTask(0)
+    metrics = task.evaluate(net, DataLoader(test, batch_size=1), runtime)
+    return {**metrics, "gammas": net.gammas(), "chance": task.chance}
+
+
 def chance_of(out: Path) -> dict:
     """The all-background level the script printed (the same test set for every run)."""
     for log in sorted(out.glob("*.log")):
@@ -78,11 +99,11 @@ def table(results, args) -> str:
                 g = " / ".join(f"{sum(abs(gs[i]) for gs in gammas) / len(gammas):.3f}" for i in range(len(gammas[0]))
                                if gammas[0][i] is not None)
             rows.append(f"| {rep} | {model} | " + " | ".join(cells) + f" | {g} |")
-    chance = chance_of(args.out)
+    chance = results[0][3]["chance"] if results and results[0][3].get("chance") else chance_of(args.out)
     seeds = " ".join(map(str, args.seeds))
     return (f"Synthetic camouflage DUTLF-V2-layout set (160 train / 40 test scenes, 64x64, `--data-seed 0`), MiT-B0 "
             f"from random init, {args.epochs} epochs of batch 8, seeds {seeds}; mean ± half-range over seeds. "
-            f"All-background chance level: {', '.join(f'{k} {v}' for k, v in chance.items()) or 'see the logs'}.\n\n"
+            f"All-background chance level: {', '.join(f'{k} {v:.3f}' if isinstance(v, float) else f'{k} {v}' for k, v in chance.items()) or 'see the logs'}.\n\n"
             + "\n".join(rows) + "\n")
 
 
@@ -100,6 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     jobs = [(rep, model, seed) for seed in args.seeds for rep in args.representations for model in args.models]
     with ThreadPoolExecutor(args.jobs) as pool:
         results = list(pool.map(lambda j: run_one(*j, args), jobs))
+    sys.path.insert(0, str(HERE))
+    results = [(rep, model, seed, reevaluate(rep, model, seed, args)) for rep, model, seed, _ in results]
     md = table(results, args)
     (args.out / "study.md").write_text(md)
     print(md)
