@@ -29,8 +29,10 @@ from lfx.models import build_lfx
 
 
 def build(name: str, variant: str, views: int, device: torch.device) -> torch.nn.Module:
+    """``lfx``, ``cmnext`` (FoP-ASM off) or ``lfx-ckpt`` (LFX with activation-checkpointed FoP-ASM blocks)."""
     torch.manual_seed(0)
-    return build_lfx("seg", variant, num_views=views, num_classes=14, fopasm=(name == "lfx")).to(device)
+    options = {"checkpoint": True} if name == "lfx-ckpt" else {}
+    return build_lfx("seg", variant, num_views=views, num_classes=14, fopasm=(name != "cmnext"), **options).to(device)
 
 
 def count_macs(model: torch.nn.Module, x: torch.Tensor) -> int:

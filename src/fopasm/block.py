@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from .functional import check_views
@@ -46,6 +47,8 @@ class FoPASM(nn.Module):
     ``residual_lowpass``        k_r, the optional AvgPool on the subspace residual (0 = off)
     ``tau``, ``drop``           the log-sum-exp temperature (0.07) and the dropout on r^S (0.1)
     ``gamma_init``              gamma's initial value (0: a fresh block is exactly the identity)
+    ``checkpoint``              not in the paper: recompute the block in backward (activation
+                                checkpointing) instead of keeping its intermediate tensors
     ``embed_dim``, ``hidden_dim``, ``rank``   d = 16, W_down width C/4, k = max(C/16, 8)
     ==========================  =====================================================================
 
@@ -87,12 +90,14 @@ class FoPASM(nn.Module):
         gamma_init: float = 0.0,
         act_layer: type[nn.Module] = nn.GELU,
         bias: bool = True,
+        checkpoint: bool = False,
         device: torch.device | str | None = None,
         dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         factory = {"device": device, "dtype": dtype}
         self.channels = channels
+        self.checkpoint = checkpoint
         # Every option is checked, also those of the parts a switch turns off: a typo never passes silently.
         check_marker_options(channels, embed_dim=embed_dim, hidden_dim=hidden_dim, tau=tau, merge=merge,
                              mean_pool=mean_pool, lse_pool=lse_pool, lowpass=marker_lowpass)
@@ -116,6 +121,12 @@ class FoPASM(nn.Module):
         if aux is None:
             aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
         check_views(center, aux, self.channels)
+        if self.checkpoint and torch.is_grad_enabled():
+            # Keep only the inputs for backward and recompute the rest (dropout draws included).
+            return FoPASMOutput(*torch.utils.checkpoint.checkpoint(self._forward, center, aux, use_reentrant=False))
+        return self._forward(center, aux)
+
+    def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
         residuals = aux if self.marker is None else self.marker(center, aux)
         out = self.subspace(center, aux, residuals)
         if self.reg is None:  # the dtype the loss has when on: float32, or float64 for float64 features
