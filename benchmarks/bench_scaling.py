@@ -7,7 +7,8 @@ For ``fopasm.wrap(..., aux_path="shared")`` (every view through every stage) and
 layer), on a timm MiT (PVTv2 with mlp_ratios 4) with random weights: forward latency (eval, no grad)
 and peak memory against S in {2, 3, 5, 9, 17, 33} at ``--size``, and against input resolution at
 S = 5, beside the plain backbone on one image. The cost of one extra view is the least-squares slope
-of latency against S, as a fraction of one plain backbone pass. Writes results/scaling.{md,json,png}.
+of latency against S, as a fraction of one plain backbone pass. Writes
+results/scaling_<backbone>.{md,json,png}.
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def make(name: str, aux_path: str | None, views: int, size: tuple[int, int]):
     backbone = make_backbone(name)
     if aux_path is None:
         return backbone, torch.randn(1, 3, *size)
+    if aux_path == "downsample-bare":  # what bounds the per-view cost: the downsampling layers alone
+        return wrap(backbone, num_views=views, aux_path="downsample", at_stages=(), fusion="none").eval(), \
+            torch.randn(1, views, 3, *size)
     model = wrap(backbone, num_views=views, aux_path=aux_path).eval()
     with torch.no_grad():  # a trained-looking wrap: the blocks' updates are really computed
         for block in model.adapters.blocks.values():
@@ -144,7 +148,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     size = tuple(args.size)
     configs = {"plain": ("plain", 1, size)}
-    configs.update({f"{a}/S={s}": (a, s, size) for a in ("shared", "downsample") for s in VIEWS})
+    configs.update({f"{a}/S={s}": (a, s, size) for a in ("shared", "downsample", "downsample-bare") for s in VIEWS})
     views_res = measure(args, configs)
     plain = views_res.pop("plain")
     print("views", {k: round(v["latency"] * 1e3, 1) for k, v in views_res.items()}, flush=True)
@@ -153,7 +157,8 @@ def main() -> None:
     size_res = measure(args, size_configs)
     print("sizes", {k: round(v["latency"] * 1e3, 1) for k, v in size_res.items()}, flush=True)
 
-    per_view = {a: slope(VIEWS, [views_res[f"{a}/S={s}"]["latency"] for s in VIEWS]) for a in ("shared", "downsample")}
+    per_view = {a: slope(VIEWS, [views_res[f"{a}/S={s}"]["latency"] for s in VIEWS])
+                for a in ("shared", "downsample", "downsample-bare")}
     rows = [[f"{s}"] + [f"{views_res[f'{a}/S={s}'][k] * (1e3 if k == 'latency' else 2**-20):.1f}"
                         for a in ("shared", "downsample") for k in ("latency", "peak")] for s in VIEWS]
     size_rows = [[f"{h}x{w}"] + [f"{size_res[f'{a}/{h}x{w}']['latency'] * 1e3:.1f}" for a in ("plain", "shared", "downsample")]
@@ -170,11 +175,16 @@ def main() -> None:
           "backbone pass:\n\n"
           + markdown_table(["aux_path", "ms per extra view", "fraction of a backbone pass"],
                            [[a, f"{per_view[a] * 1e3:.2f}", f"{per_view[a] / plain['latency']:.1%}"] for a in per_view])
+          + "\n\n`downsample-bare` is the downsample path without FoP-ASM blocks and fusion (`at_stages=()`, "
+          "`fusion='none'`): the cost of running an extra view through the four downsampling layers alone; the "
+          "rest of the downsample path's per-view cost is the FoP-ASM block and the fusion on that view."
           + "\n\n## Against input resolution (S = 5)\n\n"
           + markdown_table(["size", "plain backbone ms (1 image)", "shared ms", "downsample ms"], size_rows)
           + f"\n\n![scaling](scaling.png)\n\nMachine: `{info}`\n")
-    plot(views_res, size_res, plain, RESULTS / "scaling.png", args)
-    print(write_results("scaling", md, {"machine": info, "views": views_res, "sizes": size_res, "plain": plain,
+    name = f"scaling_{args.backbone}"
+    md = md.replace("](scaling.png)", f"]({name}.png)")
+    plot(views_res, size_res, plain, RESULTS / f"{name}.png", args)
+    print(write_results(name, md, {"machine": info, "views": views_res, "sizes": size_res, "plain": plain,
                                         "per_view_seconds": per_view}))
 
 

@@ -86,7 +86,7 @@ def table(results, args) -> str:
         mean = sum(values) / len(values)
         return f"{mean:.3f} ± {(max(values) - min(values)) / 2:.3f}"
 
-    rows = ["| representation | model | " + " | ".join(KEYS) + " | gamma per stage (mean) |", "|---|---|" + "---|" * (len(KEYS) + 1)]
+    rows = ["| representation | model | " + " | ".join(KEYS) + " | mean abs(gamma) per stage |", "|---|---|" + "---|" * (len(KEYS) + 1)]
     for rep in REPRESENTATIONS:
         for model in MODELS:
             recs = [r for (p, m, _, r) in results if p == rep and m == model]
