@@ -89,8 +89,11 @@ def main() -> None:
     parser.add_argument("--variant", default="b2")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
-    parser.add_argument("--child", help=argparse.SUPPRESS)
-    parser.add_argument("--mode", help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
+                        help="only print the peak memory of this model (lfx-ckpt: FoPASM(checkpoint=True)) for --mode "
+                             "in this process; run it with MALLOC_MMAP_THRESHOLD_=65536 MALLOC_TRIM_THRESHOLD_=0 as the "
+                             "full benchmark does")
+    parser.add_argument("--mode", choices=("forward", "train_step"), default="train_step")
     args = parser.parse_args()
     if args.child:
         return peak_memory_child(args)
