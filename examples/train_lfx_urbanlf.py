@@ -56,8 +56,9 @@ EPILOG = f"""recipes (flags left unset take these):
     ({SYNTHETIC['epochs'] * SYNTHETIC['num_samples'] // SYNTHETIC['batch_size']} steps), AdamW lr {SYNTHETIC['lr']}, warm-up {SYNTHETIC['warmup']} steps then poly 0.9,
     random zoom 1-1.5x + crop + h-flip; validation every {SYNTHETIC['eval_every']} epochs. Expect all-background (mIoU near the chance level
     printed at the end) for the first few hundred steps (in a feasibility run a center-only model,
-    --model center, stayed there). Measured once: 499 s on 2 shared CPU cores, val mIoU 42.9 against
-    a chance (all-background) level of 26.7; without the zoom/crop it memorised 64 scenes and stayed at chance.
+    --model center, stayed there). Measured in a fresh clone and venv on 2 CPU cores (one thread): 414 s
+    after an 83 s install, val mIoU 42.86 against a chance (all-background) level of 26.68; without the
+    zoom/crop it memorised 64 scenes and stayed at chance.
 """
 
 
