@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 
 from lfx import engine
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
-from lfx.figures import save_marker_figure, save_prediction_figure
+from lfx.figures import save_model_markers, save_prediction_figure
 from lfx.metrics import SODMetrics, prepare_sod_prediction
 from lfx.synthetic import write_dutlf
 
@@ -140,11 +140,8 @@ class SODTask(engine.Task):
         paths = [save_prediction_figure(out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples],
                                         [s["mask"].numpy() for s in samples], preds, task="sod",
                                         names=[s["name"] for s in samples])]
-        markers = model.angular_markers(samples[0]["views"][None].to(device)) if hasattr(model, "angular_markers") else []
-        if any(m is not None for m in markers):
-            per_sample = [None if m is None else m[0] for m in markers]
-            paths.append(save_marker_figure(out_dir / f"markers_{tag}.png", per_sample, samples[0]["views"][0]))
-        return paths
+        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png")
+        return paths + ([markers] if markers else [])
 
 
 def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[Dataset, Dataset, int]:

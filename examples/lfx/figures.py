@@ -117,3 +117,16 @@ def save_marker_figure(path: Path, markers: Sequence[Tensor | None], image: Tens
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
+
+
+def save_model_markers(model: object, views: Tensor, path: Path) -> Path | None:
+    """Draw the angular markers Phi a model computes for one sample ``views`` (S, 3, H, W), if it has any.
+
+    Returns the PNG's path, or None for a model without FoP markers (CMNeXt, MiT alone).
+    """
+    if not hasattr(model, "angular_markers"):
+        return None
+    markers = model.angular_markers(views[None])
+    if all(m is None for m in markers):
+        return None
+    return save_marker_figure(path, [None if m is None else m[0].cpu() for m in markers], views[0].cpu())
