@@ -54,7 +54,7 @@ __all__ = [
 RUN_KEYS = (
     "model", "variant", "views", "epochs", "batch_size", "lr", "weight_decay", "warmup", "seed",
     "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
-    "data_seed", "representation", "world_size", "data_root", "pretrained",
+    "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext",
 )
 
 
@@ -89,6 +89,11 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--pretrained", type=Path, default=None, help="official SegFormer mit_bX.pth for the camera branch")
     g.add_argument("--gamma-init", type=float, default=0.0, help="FoP-ASM gamma's initial value (0: identity at init)")
     g.add_argument("--gamma-lr-mult", type=float, default=1.0, help="learning-rate multiplier of the FoP-ASM gammas")
+    g.add_argument("--released-cmnext", action="store_true",
+                   help="reproduce DELIVER's released CMNeXt, on which the paper's LFX numbers were most likely "
+                        "trained: its restore step reshapes the channels-first view maps as channels-last "
+                        "(bug_compat) and every camera LayerNorm has eps 1e-5. Default: the restore step fixed "
+                        "and official SegFormer's/timm's camera eps (1e-6 in blocks and stage norms)")
     g.add_argument("--reg-weight", type=float, default=1.0, help="lambda of the FoP-ASM subspace regularization")
 
     g = parser.add_argument_group("optimisation")
@@ -504,6 +509,7 @@ def fit(
             batch = _move(batch, runtime.device)
             with runtime.autocast():
                 output = net(batch["views"])
+        grads = GradientLog(model)
             task_loss = task.loss(output.logits.float(), batch)
             loss = task_loss + output.reg_loss.float()
             _check_finite(loss, state, iters, out, runtime)
@@ -516,6 +522,7 @@ def fit(
             scaler.update()
             scheduler.step()
             state.step += 1
+            grads.add(scaler.get_scale() if scaler.is_enabled() else 1.0)
             state.epoch_step += 1
             n += 1
             sums["loss"] += float(loss.detach())
@@ -531,7 +538,7 @@ def fit(
         record = {"epoch": state.epoch + 1, "step": state.step, "complete_epoch": epoch_done,
                   "lr": optimizer.param_groups[0]["lr"], "train_loss": _mean(sums["loss"], n, runtime),
                   "task_loss": _mean(sums["task"], n, runtime), "reg_loss": _mean(sums["reg"], n, runtime),
-                  "gammas": model.gammas() if hasattr(model, "gammas") else None,
+                  "gammas": model.gammas() if hasattr(model, "gammas") else None, **grads.summary(),
                   "epoch_time_s": round(time.time() - t0, 2)}
         if last or (epoch_done and (state.epoch + 1) % args.eval_every == 0):
             state.last_metrics = task.evaluate(model, val_loader, runtime)
@@ -571,6 +578,47 @@ def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtim
             "was left as it was. Lower --lr, add --clip-grad, or turn --amp off")
 
 
+class GradientLog:
+    """Per-epoch means of the gradient norms that explain gamma's dynamics.
+
+    ``summary()`` gives ``grad_norm`` (all parameters), ``fopasm_grad_norm`` (per stage: the FoP-ASM
+    block's parameters other than gamma; with gamma = 0 they get no gradient at all) and ``gamma_grad``
+    (per stage: |dL/d gamma|), unscaled by the AMP loss scale, measured before any clipping; stages
+    without a block give None; only ``grad_norm`` for a model without ``fopasm`` blocks.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        blocks = getattr(model, "fopasm", None)
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.blocks = {int(k): b for k, b in blocks.items()} if isinstance(blocks, nn.ModuleDict) else {}
+        self.sums = {"grad_norm": 0.0, **{f"{k}.{i}": 0.0 for i in self.blocks for k in ("block", "gamma")}}
+        self.n = 0
+
+    @staticmethod
+    def _norm(params: Sequence[nn.Parameter]) -> float:
+        norms = [p.grad.detach().float().norm() for p in params if p.grad is not None]
+        return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
+
+    def add(self, scale: float) -> None:
+        """Record this step's gradients (call after ``backward``; ``scale`` is the AMP loss scale)."""
+        self.n += 1
+        self.sums["grad_norm"] += self._norm(self.params) / scale
+        for i, block in self.blocks.items():
+            gamma = block.gamma
+            self.sums[f"block.{i}"] += self._norm([p for p in block.parameters() if p is not gamma]) / scale
+            self.sums[f"gamma.{i}"] += (abs(float(gamma.grad)) if gamma.grad is not None else 0.0) / scale
+
+    def summary(self) -> dict[str, Any]:
+        if self.n == 0:
+            return {}
+        mean = {k: v / self.n for k, v in self.sums.items()}
+        if not self.blocks:
+            return {"grad_norm": mean["grad_norm"]}
+        return {"grad_norm": mean["grad_norm"],
+                **{key: [mean[f"{part}.{i}"] if i in self.blocks else None for i in range(4)]
+                   for key, part in (("fopasm_grad_norm", "block"), ("gamma_grad", "gamma"))}}
+
+
 def _mean(total: float, n: int, runtime: Runtime) -> float:
     pair = torch.tensor([total, float(n)], dtype=torch.float64)
     if runtime.distributed:
@@ -600,7 +648,8 @@ def format_metrics(metrics: dict[str, Any], keys: Sequence[str]) -> str:
 # ---------------------------------------------------------------------------------------------------
 
 
-def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes: int | None) -> nn.Module:
+def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes: int | None,
+                **fopasm_options: Any) -> nn.Module:
     """LFX, CMNeXt (``--model cmnext``: FoP-ASM off) or MiT alone (``--model center``) from the flags.
 
     Raises:
@@ -608,11 +657,18 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
     """
     from .models import build_lfx
 
-    options = {"gamma_init": args.gamma_init, "reg_weight": args.reg_weight} if args.model == "lfx" else {}
+    options = ({"gamma_init": args.gamma_init, "reg_weight": args.reg_weight, **fopasm_options}
+               if args.model == "lfx" else {})
+    released = bool(getattr(args, "released_cmnext", False))
     return build_lfx(task, args.variant, num_views=num_views, num_classes=num_classes, fopasm=args.model == "lfx",
-                     center_only=args.model == "center",
+                     center_only=args.model == "center", bug_compat=released,
+                     camera_norm_eps=1e-5 if released else None,
                      pretrained=None if args.pretrained is None else str(args.pretrained), **options)
 
+
+    ``--released-cmnext`` builds DELIVER's released code (``bug_compat=True, camera_norm_eps=1e-5``);
+    ``fopasm_options`` (e.g. ``marker=False``, ``fopasm_stages=...``: the ablations) go to ``build_lfx``
+    with ``--model lfx``.
 
 def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, splits: dict[str, int],
                    size: tuple[int, int], writer: Any, tag: str = "") -> Path:

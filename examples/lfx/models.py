@@ -81,6 +81,7 @@ class LFX(nn.Module):
         drop_path_rate: float = 0.1,
         center_only: bool = False,
         bug_compat: bool = False,
+        camera_norm_eps: float | None = None,
         **fopasm_options: Any,
     ) -> None:
         super().__init__()
@@ -112,6 +113,12 @@ class LFX(nn.Module):
         self.stage_channels = row.embed_dims
         self.use_frm, self.use_ffm = frm and not center_only, ffm and not center_only
         self.camera = build_mit(variant, drop_path_rate=drop_path_rate)
+        if camera_norm_eps is not None and not camera_norm_eps > 0:
+            raise FoPASMError(f"camera_norm_eps must be a positive number or None, got {camera_norm_eps!r}")
+        if camera_norm_eps is not None:  # DELIVER's MiT: every LayerNorm at PyTorch's default 1e-5
+            for mod in self.camera.modules():
+                if isinstance(mod, nn.LayerNorm):
+                    mod.eps = float(camera_norm_eps)
         dims, depths, m = row.embed_dims, row.depths, self.num_aux_views
         if not center_only:
             self.aux_embed = nn.ModuleList(
@@ -320,6 +327,7 @@ def build_lfx(
     drop_path_rate: float = 0.1,
     center_only: bool = False,
     bug_compat: bool = False,
+    camera_norm_eps: float | None = None,
     **fopasm_options: Any,
 ) -> LFX:
     """Build LFX (``fopasm=True``), CMNeXt (``fopasm=False``) or MiT alone (``center_only=True``).
@@ -339,6 +347,10 @@ def build_lfx(
         drop_path_rate: stochastic depth of the last camera block (and PPX block); 0.1.
         center_only: MiT + head on ``views[:, 0]``; FoP-ASM, FRM and FFM flags are then ignored.
         bug_compat: reproduce the released CMNeXt's reshape of the views in the restore step (§3.2.6).
+        camera_norm_eps: the eps of every LayerNorm in the camera branch; None keeps official SegFormer's
+            (and timm's) 1e-6 in the blocks and stage norms and 1e-5 in the patch embeddings and
+            attention reductions; 1e-5 everywhere is DELIVER's released CMNeXt. ``bug_compat=True,
+            camera_norm_eps=1e-5`` is the released code (the training scripts' ``--released-cmnext``).
         **fopasm_options: passed to :class:`fopasm.FoPASM` (``marker``, ``manifold``, ``regularization``,
             ``reg_weight``, ``merge``, ``gamma_init``, ``drop``, ...).
 
@@ -379,6 +391,7 @@ def build_lfx(
         drop_path_rate=drop_path_rate,
         center_only=center_only,
         bug_compat=bug_compat,
+        camera_norm_eps=camera_norm_eps,
         **fopasm_options,
     )
     model.pretrained_report = None
