@@ -33,6 +33,7 @@ from .common import (
     normalize_views,
     read_gray,
     read_rgb,
+    read_views,
     resize_views,
 )
 from .dutlf import (
@@ -80,6 +81,7 @@ __all__ = [
     "read_rgb",
     "read_urbanlf_label",
     "read_urbanlf_views",
+    "read_views",
     "resize_views",
     "urbanlf_label_file",
     "urbanlf_samples",
