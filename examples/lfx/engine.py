@@ -87,13 +87,13 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                    help="lfx: CMNeXt + FoP-ASM; cmnext: FoP-ASM off; center: MiT alone on the center view")
     g.add_argument("--variant", default=None, help="MiT size b0..b5 (default b2 on real data, b0 on synthetic)")
     g.add_argument("--pretrained", type=Path, default=None, help="official SegFormer mit_bX.pth for the camera branch")
-    g.add_argument("--gamma-init", type=float, default=0.0, help="FoP-ASM gamma's initial value (0: identity at init)")
-    g.add_argument("--gamma-lr-mult", type=float, default=1.0, help="learning-rate multiplier of the FoP-ASM gammas")
     g.add_argument("--released-cmnext", action="store_true",
                    help="reproduce DELIVER's released CMNeXt, on which the paper's LFX numbers were most likely "
                         "trained: its restore step reshapes the channels-first view maps as channels-last "
                         "(bug_compat) and every camera LayerNorm has eps 1e-5. Default: the restore step fixed "
                         "and official SegFormer's/timm's camera eps (1e-6 in blocks and stage norms)")
+    g.add_argument("--gamma-init", type=float, default=0.0, help="FoP-ASM gamma's initial value (0: identity at init)")
+    g.add_argument("--gamma-lr-mult", type=float, default=1.0, help="learning-rate multiplier of the FoP-ASM gammas")
     g.add_argument("--reg-weight", type=float, default=1.0, help="lambda of the FoP-ASM subspace regularization")
 
     g = parser.add_argument_group("optimisation")
@@ -502,6 +502,7 @@ def fit(
         loader_gen.manual_seed(args.seed * 100003 + state.epoch)
         net.train()
         sums = {"loss": 0.0, "task": 0.0, "reg": 0.0}
+        grads = GradientLog(model)
         n, t0 = 0, time.time()
         bar = tqdm(total=iters, initial=state.epoch_step, desc=f"epoch {state.epoch + 1}/{args.epochs}",
                    disable=not runtime.is_main, dynamic_ncols=True, leave=False)
@@ -509,12 +510,12 @@ def fit(
             batch = _move(batch, runtime.device)
             with runtime.autocast():
                 output = net(batch["views"])
-        grads = GradientLog(model)
             task_loss = task.loss(output.logits.float(), batch)
             loss = task_loss + output.reg_loss.float()
             _check_finite(loss, state, iters, out, runtime)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
+            grads.add(scaler.get_scale() if scaler.is_enabled() else 1.0)
             if args.clip_grad > 0:
                 scaler.unscale_(optimizer)
                 nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
@@ -522,7 +523,6 @@ def fit(
             scaler.update()
             scheduler.step()
             state.step += 1
-            grads.add(scaler.get_scale() if scaler.is_enabled() else 1.0)
             state.epoch_step += 1
             n += 1
             sums["loss"] += float(loss.detach())
@@ -567,17 +567,6 @@ def fit(
             "figures": figures, "record": record}
 
 
-def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtime: Runtime) -> None:
-    bad = (~torch.isfinite(loss.detach())).to(torch.float32).reshape(1)
-    if runtime.distributed:  # every rank must stop together, or the others hang in the next all-reduce
-        dist.all_reduce(bad, op=dist.ReduceOp.MAX)
-    if bad.item() > 0:
-        raise NonFiniteLossError(
-            f"non-finite loss ({float(loss.detach())}) at step {state.step + 1} (epoch {state.epoch + 1}, "
-            f"batch {state.epoch_step + 1} of {iters}); the step was not applied and {out / 'last.pt'} "
-            "was left as it was. Lower --lr, add --clip-grad, or turn --amp off")
-
-
 class GradientLog:
     """Per-epoch means of the gradient norms that explain gamma's dynamics.
 
@@ -619,6 +608,17 @@ class GradientLog:
                    for key, part in (("fopasm_grad_norm", "block"), ("gamma_grad", "gamma"))}}
 
 
+def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtime: Runtime) -> None:
+    bad = (~torch.isfinite(loss.detach())).to(torch.float32).reshape(1)
+    if runtime.distributed:  # every rank must stop together, or the others hang in the next all-reduce
+        dist.all_reduce(bad, op=dist.ReduceOp.MAX)
+    if bad.item() > 0:
+        raise NonFiniteLossError(
+            f"non-finite loss ({float(loss.detach())}) at step {state.step + 1} (epoch {state.epoch + 1}, "
+            f"batch {state.epoch_step + 1} of {iters}); the step was not applied and {out / 'last.pt'} "
+            "was left as it was. Lower --lr, add --clip-grad, or turn --amp off")
+
+
 def _mean(total: float, n: int, runtime: Runtime) -> float:
     pair = torch.tensor([total, float(n)], dtype=torch.float64)
     if runtime.distributed:
@@ -652,6 +652,10 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
                 **fopasm_options: Any) -> nn.Module:
     """LFX, CMNeXt (``--model cmnext``: FoP-ASM off) or MiT alone (``--model center``) from the flags.
 
+    ``--released-cmnext`` builds DELIVER's released code (``bug_compat=True, camera_norm_eps=1e-5``);
+    ``fopasm_options`` (e.g. ``marker=False``, ``fopasm_stages=...``: the ablations) go to ``build_lfx``
+    with ``--model lfx``.
+
     Raises:
         FileNotFoundError: ``--pretrained`` names no file.
     """
@@ -665,10 +669,6 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
                      camera_norm_eps=1e-5 if released else None,
                      pretrained=None if args.pretrained is None else str(args.pretrained), **options)
 
-
-    ``--released-cmnext`` builds DELIVER's released code (``bug_compat=True, camera_norm_eps=1e-5``);
-    ``fopasm_options`` (e.g. ``marker=False``, ``fopasm_stages=...``: the ablations) go to ``build_lfx``
-    with ``--model lfx``.
 
 def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, splits: dict[str, int],
                    size: tuple[int, int], writer: Any, tag: str = "") -> Path:
