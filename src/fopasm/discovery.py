@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
+from ._layouts import first_tensor, to_nchw
 
 __all__ = ["LAYOUTS", "StageInfo", "find_stages"]
 
@@ -46,6 +48,8 @@ class StageInfo:
         downsample: modules mapping the previous stage's output (the image for stage 0) to this stage's
             first feature map, applied in order; ``None`` when the backbone has no separable one.
         downsample_layout: the layout of the last ``downsample`` module's output.
+        downsample_input_layout: the layout the first ``downsample`` module reads (usually the previous
+            stage's; ``NCHW`` where the backbone reshapes tokens between modules, as transformers 4.x SegFormer).
     """
 
     name: str
@@ -54,6 +58,7 @@ class StageInfo:
     layout: str
     downsample: tuple[str, ...] | None = None
     downsample_layout: str | None = None
+    downsample_input_layout: str | None = None
 
 
 @dataclass
@@ -65,6 +70,7 @@ class _Record:
     stride: int | None
     channels: int | None
     order: int
+    params: int = 0
 
 
 def _spatial_ok(n: int, size: int, stride: int) -> bool:
@@ -116,14 +122,17 @@ def _probe(backbone: nn.Module, size: tuple[int, int], prefer: str | None) -> tu
 
     def hook(name: str):
         def fn(module: nn.Module, args: tuple, output: object) -> None:
-            if isinstance(output, Tensor) and output.dim() in (3, 4):
+            out = first_tensor(output)  # a bare map, or the first item of a tuple / ModelOutput
+            if out is not None and out.dim() in (3, 4):
                 inp = args[0] if args and isinstance(args[0], Tensor) else None
-                read = read_layout(tuple(output.shape), size, prefer)
+                read = read_layout(tuple(out.shape), size, prefer)
                 layout, stride, channels = read if read else (None, None, None)
-                records[name] = _Record(name, inp, output, layout, stride, channels, next(counter))
+                params = sum(p.numel() for p in module.parameters())
+                records[name] = _Record(name, inp, out, layout, stride, channels, next(counter), params)
         return fn
 
-    image = torch.zeros(1, _in_chans(backbone), *size)
+    # random, not zeros: with zeros many maps are constant, and maps are matched by value across reshapes
+    image = torch.rand(1, _in_chans(backbone), *size, generator=torch.Generator().manual_seed(0))
     param = next(iter(backbone.parameters()), None)
     if param is not None:
         image = image.to(device=param.device, dtype=param.dtype)
@@ -166,14 +175,60 @@ def _is_passthrough(r: _Record) -> bool:
     return r.inp is not None and r.out is r.inp
 
 
-def _candidates(records: dict[str, _Record]) -> dict[str, dict[int, _Record]]:
-    """Per parent module: stride -> last child (in execution order) producing a feature map at it."""
+_INDEX = re.compile(r"\.\d+(?=\.|$)")
+# direct children of a stage that downsample its input: timm (ConvNeXt, PVTv2, Swin, MetaFormer),
+# transformers ConvNeXt (``downsampling_layer``) and SegFormer 5.x (``patch_embeddings``)
+_INNER_DOWNSAMPLE = ("downsample", "downsampling_layer", "patch_embeddings")
+
+
+def _candidates(records: dict[str, _Record], key=_parent) -> dict[str, dict[int, _Record]]:
+    """Per ``key`` (the parent module): stride -> last member (in execution order) producing a map at it."""
     groups: dict[str, dict[int, _Record]] = {}
     for r in sorted(records.values(), key=lambda r: r.order):
         if r.layout is None or _is_passthrough(r):
             continue
-        groups.setdefault(_parent(r.name), {})[r.stride] = r
+        groups.setdefault(key(r.name), {})[r.stride] = r
     return groups
+
+
+def _pattern(name: str) -> str:
+    """``encoder.layers.2.blocks.1`` -> ``encoder.layers.#.blocks.#``: stages spread over several parents."""
+    return _INDEX.sub(".#", name)
+
+
+def _as_nchw(t: Tensor, size: tuple[int, int]) -> Tensor | None:
+    read = read_layout(tuple(t.shape), size)
+    return to_nchw(t, read[0], size, read[1]) if read else None
+
+
+def _same_map(a: Tensor, b: Tensor, size: tuple[int, int]) -> bool:
+    """``a`` is ``b``, or the same map in another layout (a backbone that reshapes between modules)."""
+    if a is b:
+        return True
+    if a.numel() != b.numel() or a.dim() not in (3, 4) or b.dim() not in (3, 4):
+        return False
+    na, nb = _as_nchw(a, size), _as_nchw(b, size)
+    return na is not None and nb is not None and na.shape == nb.shape and torch.equal(na, nb)
+
+
+def _feeds(r: _Record, records: dict[str, _Record], size: tuple[int, int]) -> bool:
+    """Whether a later module reads ``r``'s output: a stage must feed the next (a backbone's output norms do not)."""
+    later = [q for q in records.values() if q.order > r.order and q.inp is not None]
+    return any(q.inp is r.out for q in later) or any(_same_map(q.inp, r.out, size) for q in later)
+
+
+def _pick(found: list[tuple[str, dict[int, _Record]]], depth) -> dict[int, _Record]:
+    """The shallowest group; at equal depth the one whose stages run last at every stride, interleaved with
+    the first (SegFormer 4.x: ``encoder.layer_norm.k`` after ``encoder.patch_embeddings.k``)."""
+    found = sorted(found, key=lambda pg: (depth(pg[0]), min(r.order for r in pg[1].values())))
+    best_key, best = found[0]
+    for key, g in found[1:]:
+        if depth(key) != depth(best_key):
+            break
+        if all(best[s].order < g[s].order for s in STRIDES) and all(
+                g[a].order < best[b].order for a, b in itertools.pairwise(STRIDES)):
+            best_key, best = key, g
+    return best
 
 
 def _describe(groups: dict[str, dict[int, _Record]]) -> str:
@@ -186,30 +241,64 @@ def _describe(groups: dict[str, dict[int, _Record]]) -> str:
     return "\n".join(lines[:20]) or "  (no module produced a feature map)"
 
 
-def _downsample_chain(stage: _Record, prev: Tensor, records: dict[str, _Record]) -> tuple[tuple[str, ...], str] | None:
-    """The modules that map ``prev`` (the previous stage's output or the image) to ``stage``'s first map."""
-    chain: list[_Record] = []
+def _within(name: str, scope: str) -> bool:
+    return name.startswith(scope + ".")
+
+
+def _downsample_chain(stage: _Record, prev: Tensor, prev_name: str, prev_layout: str, records: dict[str, _Record],
+                      size: tuple[int, int]) -> tuple[tuple[str, ...], str, str] | None:
+    """The modules that map ``prev`` (the previous stage's output or the image) to a ``stage``-shaped map.
+
+    Walks back from the stage's input to ``prev``, then keeps the modules up to the one that reaches the
+    stage's stride and channels and the parameter-light ones (norms) right after it; heavier modules after it
+    are the stage's body (the blocks before a stage end such as transformers' ``layers.k.blocks.-1``).
+    Returns ``(names, output layout, input layout)``.
+    """
     if stage.inp is None:
         return None
+    steps: list[_Record] = []
     target = stage.inp
-    while target is not prev:  # walk back from the stage's input to prev through at most 3 modules
+    for _ in range(64):
+        if _same_map(target, prev, size):
+            break
         producers = [r for r in records.values() if r.out is target and r.inp is not None
-                     and not stage.name.startswith(r.name + ".") and not r.name.startswith(stage.name + ".")]
-        # an in-place module (its output is its input) would be silently skipped: not separable
-        if not producers or len(chain) == 3 or any(_is_passthrough(r) for r in producers):
+                     and not _within(stage.name, r.name) and not _within(r.name, stage.name)
+                     and not _within(prev_name, r.name) and r.name != prev_name]
+        # a pass-through inside a producer (an Identity norm of a stem) is part of it; any other
+        # in-place module (its output is its input) would be silently skipped: not separable
+        producers = [r for r in producers if not (_is_passthrough(r) and any(
+            _within(r.name, q.name) and not _is_passthrough(q) for q in producers))]
+        if not producers or any(_is_passthrough(r) for r in producers):
             return None
         step = min(producers, key=lambda r: r.name.count("."))
-        chain.insert(0, step)
+        steps.insert(0, step)
         target = step.inp
-    inner = records.get(f"{stage.name}.downsample")
-    if inner is not None and not _is_passthrough(inner):
-        chain.append(inner)
-    if not chain or chain[-1].layout is None:
+    else:
         return None
-    last = chain[-1]
-    if (last.channels, last.stride) != (stage.channels, stage.stride):
+    for child in _INNER_DOWNSAMPLE:
+        scope = f"{stage.name}.{child}"  # a module, or a ModuleList run item by item (transformers ConvNeXt)
+        inner = [records[scope]] if scope in records else sorted(
+            (r for n, r in records.items() if n.startswith(scope + ".") and n[len(scope) + 1:].isdigit()),
+            key=lambda r: r.order)
+        inner = [r for r in inner if not _is_passthrough(r)]
+        if inner:
+            steps.extend(inner)
+            break
+    reach = next((i for i, r in enumerate(steps) if r.layout is not None
+                  and (r.channels, r.stride) == (stage.channels, stage.stride)), None)
+    if reach is None:
         return None
-    return tuple(r.name for r in chain), last.layout
+    chain = steps[:reach + 1]
+    for r in steps[reach + 1:]:
+        if r.params > 2 * stage.channels or r.layout is None or (r.channels, r.stride) != (stage.channels,
+                                                                                           stage.stride):
+            break
+        chain.append(r)
+    if len(chain) > 3:
+        return None
+    first = chain[0].inp
+    in_layout = prev_layout if first is prev else (read_layout(tuple(first.shape), size) or (prev_layout,))[0]
+    return tuple(r.name for r in chain), chain[-1].layout, in_layout
 
 
 def find_stages(
@@ -261,7 +350,10 @@ def find_stages(
     groups = _candidates(records)
     if stages == "auto":
         found = [(p, g) for p, g in groups.items() if all(s in g for s in STRIDES)]
-        if not found:
+        # stage ends spread over several parents (transformers Swin: encoder.layers.k.blocks.-1)
+        spread = [(p, g) for p, g in _candidates(records, key=_pattern).items()
+                  if all(s in g for s in STRIDES) and all(_feeds(g[s], records, size) for s in STRIDES[:-1])]
+        if not found and not spread:
             raise FoPASMError(
                 f"could not find four stages at strides {STRIDES} (probe input {size[0]}x{size[1]}). "
                 f"Candidates by parent module:\n{_describe(groups)}\n"
@@ -269,8 +361,12 @@ def find_stages(
                 "stages=['layer1', 'layer2', 'layer3', 'layer4'], layout='NCHW') with names from "
                 "backbone.named_modules(); fopasm.discovery.find_stages(backbone, stages=[...]) checks them."
             )
-        _, by_stride = min(found, key=lambda pg: (pg[0].count(".") if pg[0] else -1, min(
-            r.order for r in pg[1].values())))
+        feeding = [(p, g) for p, g in found if all(_feeds(g[s], records, size) for s in STRIDES[:-1])]
+        if feeding:
+            by_stride = _pick(feeding, lambda p: p.count(".") if p else -1)
+        else:
+            by_stride = _pick(spread, lambda p: p.count(".")) if spread else _pick(
+                found, lambda p: p.count(".") if p else -1)
         picked = [by_stride[s] for s in STRIDES]
     else:
         picked = []
@@ -285,7 +381,7 @@ def find_stages(
             picked.append(r)
 
     infos = []
-    prev = image
+    prev, prev_name, prev_layout = image, "", "NCHW"
     for k, r in enumerate(picked):
         lay = layouts[k] if layout is not None else r.layout
         if lay != r.layout:  # the user's layout: re-read channels and stride under it
@@ -295,10 +391,9 @@ def find_stages(
             stride = round(size[0] / hw) if lay != "NLC" else round(math.sqrt(size[0] * size[1] / shape[1]))
         else:
             ch, stride = r.channels, r.stride
-        chain = _downsample_chain(r, prev, records)
-        infos.append(StageInfo(r.name, int(ch), int(stride), lay, chain[0] if chain else None,
-                               chain[1] if chain else None))
-        prev = r.out
+        chain = _downsample_chain(r, prev, prev_name, prev_layout, records, size)
+        infos.append(StageInfo(r.name, int(ch), int(stride), lay, *(chain or (None, None, None))))
+        prev, prev_name, prev_layout = r.out, r.name, lay
     strides = [i.stride for i in infos]
     if any(b <= a for a, b in itertools.pairwise(strides)):
         raise FoPASMError(f"stages {[i.name for i in infos]} have strides {strides}; they must increase")

@@ -18,7 +18,6 @@ plain backbone. :meth:`LightFieldBackbone.unwrap` removes them.
 from __future__ import annotations
 
 import inspect
-import math
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from torch import Tensor, nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
 from ._errors import FoPASMError
+from ._layouts import first_tensor, from_nchw, replace_first, to_nchw
 from .block import FoPASM
 from .discovery import STRIDES, StageInfo, find_stages
 from .fusion import ViewFusion
@@ -57,37 +57,11 @@ class _Run:
     b: int
     s: int
     size: tuple[int, int]
-    aux_in: Tensor | None = None  # downsample path: ((b a), ...) auxiliary input of the next chain
+    aux_in: Tensor | None = None  # downsample path: ((b a), c, h, w) auxiliary input of the next chain
+    chain_args: dict[int, tuple[tuple, dict]] = field(default_factory=dict)  # center's extra args per chain module
     center: list[Tensor] = field(default_factory=list)
     aux: list[Tensor] = field(default_factory=list)
     reg: list[Tensor] = field(default_factory=list)
-
-
-def _token_hw(n: int, size: tuple[int, int], stride: int) -> tuple[int, int]:
-    for h in (math.ceil(size[0] / stride), size[0] // stride):
-        for w in (math.ceil(size[1] / stride), size[1] // stride):
-            if h * w == n:
-                return h, w
-    raise FoPASMError(f"{n} tokens do not form a grid at stride {stride} of a {size[0]}x{size[1]} input")
-
-
-def to_nchw(x: Tensor, layout: str, size: tuple[int, int], stride: int) -> Tensor:
-    """``NHWC`` ``(b, h, w, c)`` or tokens ``(b, h*w, c)`` to ``(b, c, h, w)``."""
-    if layout == "NHWC":
-        return x.permute(0, 3, 1, 2)
-    if layout == "NLC":
-        h, w = _token_hw(x.shape[1], size, stride)
-        return x.transpose(1, 2).unflatten(2, (h, w))
-    return x
-
-
-def from_nchw(x: Tensor, layout: str) -> Tensor:
-    """``(b, c, h, w)`` back to ``layout``, contiguous so the backbone's ``view`` calls keep working."""
-    if layout == "NHWC":
-        return x.permute(0, 2, 3, 1).contiguous()
-    if layout == "NLC":
-        return x.flatten(2).transpose(1, 2).contiguous()
-    return x
 
 
 class LightFieldBackbone(nn.Module):
@@ -130,6 +104,9 @@ class LightFieldBackbone(nn.Module):
         self._freeze_norms = False
         self._handles = [modules[s.name].register_forward_hook(partial(self._stage_hook, k))
                          for k, s in enumerate(stages)]
+        if aux_path == "downsample":  # modules such as Swin's patch merging take more than the map
+            self._handles += [m.register_forward_pre_hook(self._chain_args_hook, with_kwargs=True)
+                              for chain in self._chains for m in chain]
         self._active = True  # a bool, not the handles: Dynamo cannot represent a RemovableHandle
         _WRAPPED.add(backbone)
 
@@ -187,7 +164,7 @@ class LightFieldBackbone(nn.Module):
             if self.aux_path == "shared":
                 self.backbone(views.flatten(0, 1))
             else:
-                run.aux_in = views[:, 1:].flatten(0, 1)
+                run.aux_in = views[:, 1:].flatten(0, 1)  # the image: NCHW
                 self.backbone(views[:, 0])
         finally:
             self._runs.pop()
@@ -197,19 +174,28 @@ class LightFieldBackbone(nn.Module):
         reg = torch.stack(run.reg).sum() if run.reg else views.new_zeros((), dtype=torch.float32)
         return WrapOutput(run.center, run.aux, reg)
 
-    def _stage_hook(self, k: int, module: nn.Module, args: tuple, output: Tensor) -> Tensor | None:
+    def _chain_args_hook(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        if self._runs:  # the arguments besides the map (e.g. (height, width)) hold for the aux views too
+            self._runs[-1].chain_args[id(module)] = (args[1:], kwargs)
+
+    def _run_chain(self, k: int, run: _Run) -> Tensor:
+        info = self.stages[k]
+        a = from_nchw(run.aux_in, info.downsample_input_layout or "NCHW")
+        for m in self._chains[k]:
+            extra, kwargs = run.chain_args.get(id(m), ((), {}))
+            a = first_tensor(m(a, *extra, **kwargs))
+        return to_nchw(a, info.downsample_layout, run.size, info.stride).unflatten(0, (run.b, run.s - 1))
+
+    def _stage_hook(self, k: int, module: nn.Module, args: tuple, output: object) -> object:
         if not self._runs:
             return None  # the backbone called on its own: leave the output alone
         run, info = self._runs[-1], self.stages[k]
-        x = to_nchw(output, info.layout, run.size, info.stride)
+        x = to_nchw(first_tensor(output), info.layout, run.size, info.stride)
         if self.aux_path == "shared":
             x = x.unflatten(0, (run.b, run.s))
             center, aux = x[:, 0], x[:, 1:]
         else:
-            center, a = x, run.aux_in
-            for m in self._chains[k]:
-                a = m(a)
-            aux = to_nchw(a, info.downsample_layout, run.size, info.stride).unflatten(0, (run.b, run.s - 1))
+            center, aux = x, self._run_chain(k, run)
         if str(k) in self.adapters.blocks:
             out = self.adapters.blocks[str(k)](center, aux)
             center, aux = out.center, out.aux
@@ -219,9 +205,10 @@ class LightFieldBackbone(nn.Module):
         run.center.append(center)
         run.aux.append(aux)
         if self.aux_path == "shared":
-            return from_nchw(torch.cat([center.unsqueeze(1), aux], dim=1).flatten(0, 1), info.layout)
-        run.aux_in = from_nchw(aux.flatten(0, 1), info.layout)
-        return from_nchw(center, info.layout)
+            return replace_first(output, from_nchw(torch.cat([center.unsqueeze(1), aux], dim=1).flatten(0, 1),
+                                                   info.layout))
+        run.aux_in = aux.flatten(0, 1)
+        return replace_first(output, from_nchw(center, info.layout))
 
     # -- training mode, unwrap -------------------------------------------------------------------------
     def train(self, mode: bool = True) -> LightFieldBackbone:
@@ -352,8 +339,8 @@ def wrap(
         if missing:
             raise FoPASMError(
                 f"aux_path='downsample' needs a separable downsampling layer before every stage; none found for "
-                f"stages {missing} (it exists in timm PVTv2/MiT, ConvNeXt and Swin and torchvision ConvNeXt "
-                "and Swin). Use aux_path='shared' for this backbone.")
+                f"stages {missing} (it exists in timm PVTv2/MiT, ConvNeXt, Swin and MetaFormer, torchvision ConvNeXt "
+                "and Swin, transformers SegFormer, ConvNeXt and Swin). Use aux_path='shared' for this backbone.")
 
     param = next(iter(backbone.parameters()), None)
     factory = {"device": block_options.pop("device", None) or (param.device if param is not None else None),
