@@ -30,8 +30,9 @@ FOUR = ["stage1", "stage2", "stage3", "stage4"]
 
 def _hidden(model: nn.Module, x: torch.Tensor, **kw) -> list[torch.Tensor]:
     """The model's own four stage maps, NCHW, from its ``hidden_states`` (the first entry is the stem's)."""
-    hs = list(model(x, output_hidden_states=True, **kw).hidden_states)
-    return hs[-4:]
+    out = model(x, output_hidden_states=True, **kw)
+    # Swin: the maps are reshaped_hidden_states (hidden_states are tokens in transformers 4.x)
+    return list(getattr(out, "reshaped_hidden_states", None) or out.hidden_states)[-4:]
 
 
 def segformer() -> nn.Module:
@@ -71,8 +72,7 @@ def metaformer(kind: str) -> nn.Module:
 BACKBONES = {
     "hf-segformer": (segformer, _hidden, ("shared", "downsample")),
     "hf-convnext": (convnext, _hidden, ("shared", "downsample")),
-    "hf-swin": (swin, lambda m, x: list(m(x, output_hidden_states=True, output_hidden_states_before_downsampling=True)
-                                        .reshaped_hidden_states)[-4:],
+    "hf-swin": (swin, lambda m, x: _hidden(m, x, output_hidden_states_before_downsampling=True),
                 ("shared", "downsample")),
     "hf-convnext-backbone": (lambda: convnext(True), _hidden, ("shared", "downsample")),
     "hf-swin-backbone": (lambda: swin(True), _hidden, ("shared", "downsample")),
