@@ -9,10 +9,17 @@ original modules (§1.3); :func:`load_mit_checkpoint` maps those names onto timm
     patch_embed{s}.*, s > 1   -> stages.{s-1}.downsample.*
     block{s}.{j}.*            -> stages.{s-1}.blocks.{j}.*   (mlp.dwconv.dwconv -> mlp.dwconv)
     norm{s}.*                 -> stages.{s-1}.norm.*
+
+It also reads MiT weights in transformers' names (:func:`hf_to_timm_state`): the hub's ``nvidia/mit-b*``
+files and ``save_pretrained`` folders (4.x names, ``[segformer.]encoder.block.k.j.*``, key and value as two
+linears that timm keeps as one ``kv``: concatenated, key first) and a 5.x ``state_dict()``
+(``[segformer.]stages.k.*``). transformers runs every SegFormer LayerNorm with eps 1e-5; MiT (and this
+camera branch) uses 1e-6 in the blocks' and stages' norms, so features differ slightly (~1e-4 relative).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from typing import Any, NamedTuple
@@ -30,6 +37,7 @@ __all__ = [
     "build_mit",
     "load_mit_checkpoint",
     "mit_stage",
+    "hf_to_timm_state",
     "official_to_timm_key",
 ]
 
@@ -137,6 +145,85 @@ def official_to_timm_key(key: str) -> str | None:
     return None
 
 
+# transformers' block-local names -> timm's (4.x first, then 5.x)
+_HF_BLOCK = {
+    "layer_norm_1": "norm1", "attention.self.query": "attn.q", "attention.self.sr": "attn.sr",
+    "attention.self.layer_norm": "attn.norm", "attention.output.dense": "attn.proj", "layer_norm_2": "norm2",
+    "mlp.dense1": "mlp.fc1", "mlp.dwconv.dwconv": "mlp.dwconv", "mlp.dense2": "mlp.fc2",
+    "layernorm_before": "norm1", "attention.q_proj": "attn.q", "attention.sequence_reduction.sequence_reduction":
+    "attn.sr", "attention.sequence_reduction.layer_norm": "attn.norm", "attention.o_proj": "attn.proj",
+    "layernorm_after": "norm2", "mlp.fc1": "mlp.fc1", "mlp.fc2": "mlp.fc2",
+}
+_HF_KV = {"attention.self.key": 0, "attention.self.value": 1, "attention.k_proj": 0, "attention.v_proj": 1}
+_HF4 = re.compile(r"^(?:segformer\.)?encoder\.(?:(patch_embeddings)\.(\d)|(block)\.(\d)\.(\d+)|(layer_norm)\.(\d))\.(.+)$")
+_HF5 = re.compile(r"^(?:segformer\.)?stages\.(\d)\.(?:(patch_embeddings)|(blocks)\.(\d+)|(layer_norm))\.(.+)$")
+
+
+def _hf_target(key: str) -> tuple[str, int | None] | None:
+    """timm's name for a transformers MiT key, and 0/1 for the key/value half of ``kv``; None if not MiT's."""
+    if m := _HF4.match(key):
+        embed, block, norm = (m[1], m[2]), (m[3], m[4], m[5]), (m[6], m[7])
+        stage, rest = int(embed[1] or block[1] or norm[1]), m[8]
+        kind = "embed" if embed[0] else "block" if block[0] else "norm"
+        index = block[2]
+    elif m := _HF5.match(key):
+        stage, rest = int(m[1]), m[6]
+        kind = "embed" if m[2] else "block" if m[3] else "norm"
+        index = m[4]
+    else:
+        return None
+    if kind == "embed":
+        rest = rest.replace("layer_norm.", "norm.")
+        return (f"patch_embed.{rest}" if stage == 0 else f"stages.{stage}.downsample.{rest}"), None
+    if kind == "norm":
+        return f"stages.{stage}.norm.{rest}", None
+    local, _, leaf = rest.rpartition(".")
+    prefix = f"stages.{stage}.blocks.{index}."
+    if local in _HF_KV:
+        return f"{prefix}attn.kv.{leaf}", _HF_KV[local]
+    return (f"{prefix}{_HF_BLOCK[local]}.{leaf}", None) if local in _HF_BLOCK else None
+
+
+def _is_hf(state: dict[str, Tensor]) -> bool:
+    return any(_HF4.match(k) or _HF5.match(k) for k in state)
+
+
+def hf_to_timm_state(state: dict[str, Tensor]) -> tuple[dict[str, Tensor], dict[str, list[str]], list[str]]:
+    """A transformers MiT state dict (4.x or 5.x names, with or without ``segformer.``) in timm's names.
+
+    Returns:
+        ``(timm state, timm key -> the checkpoint keys it came from, checkpoint keys with no MiT tensor)``;
+        a key or value linear without its partner is among the latter.
+
+    Example:
+        >>> import torch
+        >>> sd = {"encoder.block.0.0.attention.self.key.bias": torch.zeros(2),
+        ...       "encoder.block.0.0.attention.self.value.bias": torch.ones(2), "classifier.bias": torch.zeros(3)}
+        >>> out, sources, unexpected = hf_to_timm_state(sd)
+        >>> out["stages.0.blocks.0.attn.kv.bias"].tolist(), unexpected
+        ([0.0, 0.0, 1.0, 1.0], ['classifier.bias'])
+    """
+    out: dict[str, Tensor] = {}
+    sources: dict[str, list[str]] = {}
+    halves: dict[str, dict[int, tuple[str, Tensor]]] = {}
+    unexpected = []
+    for key, value in state.items():
+        target = _hf_target(key)
+        if target is None:
+            unexpected.append(key)
+        elif target[1] is None:
+            out[target[0]], sources[target[0]] = value, [key]
+        else:
+            halves.setdefault(target[0], {})[target[1]] = (key, value)
+    for target, parts in halves.items():
+        if set(parts) != {0, 1}:
+            unexpected.extend(k for k, _ in parts.values())
+            continue
+        out[target] = torch.cat([parts[0][1], parts[1][1]], dim=0)
+        sources[target] = [parts[0][0], parts[1][0]]
+    return out, sources, unexpected
+
+
 class MiTLoadReport(NamedTuple):
     """What :func:`load_mit_checkpoint` did; every list holds checkpoint (official) names unless noted."""
 
@@ -155,11 +242,14 @@ class MiTLoadReport(NamedTuple):
 def _read_state_dict(path_or_state_dict: str | os.PathLike | dict[str, Any]) -> dict[str, Tensor]:
     if isinstance(path_or_state_dict, (str, os.PathLike)):
         path = os.fspath(path_or_state_dict)
+        if os.path.isdir(path):
+            return _read_folder(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(
-                f"MiT checkpoint not found: {path!r} (expected an official mit_b*.pth file)"
+                f"MiT checkpoint not found: {path!r} (expected an official mit_b*.pth file, a transformers "
+                "model.safetensors / pytorch_model.bin, or a save_pretrained folder)"
             )
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = _read_file(path)
     elif isinstance(path_or_state_dict, dict):
         state = path_or_state_dict
     else:
@@ -176,6 +266,33 @@ def _read_state_dict(path_or_state_dict: str | os.PathLike | dict[str, Any]) -> 
             f"the MiT checkpoint must map names to tensors; these entries are not tensors: {bad[:5]}"
         )
     return state
+
+
+def _read_file(path: str) -> dict[str, Tensor]:
+    if path.endswith(".safetensors"):
+        from safetensors.torch import load_file
+
+        return load_file(path)
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _read_folder(path: str) -> dict[str, Tensor]:
+    """A ``save_pretrained`` folder: one file or shards listed in the ``*.index.json``."""
+    for name in ("model.safetensors", "pytorch_model.bin"):
+        if os.path.isfile(os.path.join(path, name)):
+            return _read_file(os.path.join(path, name))
+        index = os.path.join(path, name + ".index.json")
+        if os.path.isfile(index):
+            with open(index) as f:
+                shards = sorted(set(json.load(f)["weight_map"].values()))
+            state: dict[str, Tensor] = {}
+            for shard in shards:
+                state.update(_read_file(os.path.join(path, shard)))
+            return state
+    raise FileNotFoundError(
+        f"no MiT weights in folder {path!r}: expected model.safetensors, pytorch_model.bin or their "
+        f".index.json (a transformers save_pretrained folder), found {sorted(os.listdir(path))[:10]}"
+    )
 
 
 def _find_mit(model_or_backbone: nn.Module) -> PyramidVisionTransformerV2:
@@ -195,15 +312,19 @@ def load_mit_checkpoint(
     path_or_state_dict: str | os.PathLike | dict[str, Any],
     strict: bool = False,
 ) -> MiTLoadReport:
-    """Load an official SegFormer ``mit_b*.pth`` (official key names, §1.3) into a timm MiT.
+    """Load MiT weights (official ``mit_b*.pth`` names, §1.3, or transformers' names) into a timm MiT.
+
+    The format is told from the keys: official (``block1.0.*``), transformers 4.x (``[segformer.]encoder.*``,
+    as in the hub's ``nvidia/mit-b*`` and ``save_pretrained`` files) or 5.x (``[segformer.]stages.*``).
 
     Tensors whose shape differs from the backbone's are not copied (and reported); with ``strict=True``
     any missing, unexpected or mismatched key raises before a single tensor is copied.
 
     Args:
         model_or_backbone: a backbone from :func:`build_mit`, or an ``LFX`` (its ``.camera`` is loaded).
-        path_or_state_dict: path of the ``.pth`` file, or the state dict itself (possibly wrapped in
-            ``{"state_dict": ...}`` or ``{"model": ...}``).
+        path_or_state_dict: path of a ``.pth`` / ``.bin`` / ``.safetensors`` file, a ``save_pretrained``
+            folder (sharded or not), or the state dict itself (possibly wrapped in ``{"state_dict": ...}`` or
+            ``{"model": ...}``).
         strict: fail on any missing, unexpected or mismatched key.
 
     Returns:
@@ -224,22 +345,33 @@ def load_mit_checkpoint(
     mit = _find_mit(model_or_backbone)
     state = _read_state_dict(path_or_state_dict)
     own = mit.state_dict()
+    if _is_hf(state):  # transformers' names (hub nvidia/mit-b*, save_pretrained, 5.x state_dict)
+        converted, sources, unexpected = hf_to_timm_state(state)
+    else:  # the official SegFormer names
+        converted, sources, unexpected = {}, {}, []
+        for key, value in state.items():
+            target = official_to_timm_key(key)
+            if target is None:
+                unexpected.append(key)
+            else:
+                converted[target], sources[target] = value, [key]
     to_copy: dict[str, Tensor] = {}
-    loaded, unexpected, mismatched = [], [], []
-    for key, value in state.items():
-        target = official_to_timm_key(key)
-        if target is None or target not in own:
-            unexpected.append(key)
+    loaded, mismatched = [], []
+    for target, value in converted.items():
+        keys = sources[target]
+        if target not in own:
+            unexpected.extend(keys)
         elif tuple(value.shape) != tuple(own[target].shape):
-            mismatched.append((key, tuple(value.shape), tuple(own[target].shape)))
+            mismatched.append((" + ".join(keys), tuple(value.shape), tuple(own[target].shape)))
         else:
             to_copy[target] = value
-            loaded.append(key)
+            loaded.extend(keys)
     missing = [k for k in own if k not in to_copy]
     report = MiTLoadReport(loaded, missing, unexpected, mismatched)
     if strict and (missing or unexpected or mismatched):
+        where = f"{os.fspath(path_or_state_dict)!r}: " if isinstance(path_or_state_dict, (str, os.PathLike)) else ""
         raise FoPASMError(
-            f"{report} (strict=True); missing e.g. {missing[:3]}, unexpected e.g. {unexpected[:3]}, "
+            f"{where}{report} (strict=True); missing e.g. {missing[:3]}, unexpected e.g. {unexpected[:3]}, "
             f"mismatched e.g. {mismatched[:2]}; pass strict=False to load what matches"
         )
     with torch.no_grad():
