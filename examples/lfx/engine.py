@@ -54,7 +54,7 @@ __all__ = [
 RUN_KEYS = (
     "model", "variant", "views", "epochs", "batch_size", "lr", "weight_decay", "warmup", "seed",
     "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
-    "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext",
+    "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext", "gamma_warmup",
 )
 
 
@@ -94,6 +94,9 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                         "and official SegFormer's/timm's camera eps (1e-6 in blocks and stage norms)")
     g.add_argument("--gamma-init", type=float, default=0.0, help="FoP-ASM gamma's initial value (0: identity at init)")
     g.add_argument("--gamma-lr-mult", type=float, default=1.0, help="learning-rate multiplier of the FoP-ASM gammas")
+    g.add_argument("--gamma-warmup", type=int, default=0, metavar="STEPS",
+                   help="hold the FoP-ASM gammas at --gamma-init for the first STEPS steps (their learning rate 0), "
+                        "so the blocks train before gamma can turn them down")
     g.add_argument("--reg-weight", type=float, default=1.0, help="lambda of the FoP-ASM subspace regularization")
 
     g = parser.add_argument_group("optimisation")
@@ -275,10 +278,12 @@ def warmup_poly(step: int, *, total: int, warmup: int, power: float = 0.9, warmu
 class _PolyFactor:
     """The schedule as a callable object: LambdaLR's state dict then holds its two numbers, not code."""
 
-    def __init__(self, total: int, warmup: int) -> None:
-        self.total, self.warmup = total, warmup
+    def __init__(self, total: int, warmup: int, hold: int = 0) -> None:
+        self.total, self.warmup, self.hold = total, warmup, hold
 
     def __call__(self, step: int) -> float:
+        if step < self.hold:  # the gammas' group under --gamma-warmup: held at their initial value
+            return 0.0
         return warmup_poly(step, total=self.total, warmup=self.warmup)
 
 
@@ -465,7 +470,9 @@ def fit(
     stop = min(total, args.max_steps) if args.max_steps else total
 
     optimizer = build_optimizer(model, lr=args.lr, weight_decay=args.weight_decay, gamma_lr_mult=args.gamma_lr_mult)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _PolyFactor(total, args.warmup))
+    hold = getattr(args, "gamma_warmup", 0) or 0
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, [_PolyFactor(total, args.warmup, hold if g["name"] == "gamma" else 0) for g in optimizer.param_groups])
     scaler = torch.amp.GradScaler(runtime.device.type, enabled=runtime.amp_dtype == torch.float16)
     state = TrainState()
     config = _run_config(args, runtime)
