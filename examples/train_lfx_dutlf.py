@@ -15,8 +15,10 @@ MAE, S-measure (alpha 0.5), max/mean/adaptive E- and F-measure (beta^2 0.3), as 
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +31,9 @@ from torch.utils.data import DataLoader, Dataset
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when run as a script
 
 from lfx import engine
+from lfx.cli import ArgumentParser, run_main
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
-from lfx.figures import save_model_markers, save_prediction_figure
+from lfx.figures import save_model_markers, save_prediction_figure, view_difference
 from lfx.metrics import SODMetrics, prepare_sod_prediction
 from lfx.synthetic import write_dutlf
 
@@ -55,14 +58,15 @@ EPILOG = f"""recipes (flags left unset take these):
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=EPILOG,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], epilog=EPILOG,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     engine.add_common_args(parser)
     parser.add_argument("--representation", choices=("sai", "fs"), default="fs",
                         help="sai: views from the 9x9 mosaic; fs: all-in-focus image + focal slices")
     parser.add_argument("--views", type=int, default=5,
                         help="inputs per sample incl. the center/all-in-focus image (sai: 1, 5, 9, 33 or 81; fs: 1..13)")
     args = parser.parse_args(argv)
+    engine.check_args(parser, args)
     args.synthetic = args.synthetic or args.data_root is None
     recipe = SYNTHETIC if args.synthetic else REAL
     for key in ("variant", "size", "epochs", "batch_size", "lr", "eval_every"):
@@ -72,10 +76,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.num_samples = SYNTHETIC["num_samples"]
     if args.out is None:
         args.out = Path("runs") / f"lfx_dutlf_{args.representation}{'_syn' if args.synthetic else ''}"
-    for name in ("epochs", "batch_size", "eval_every", "num_samples", "views"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.views < 1:
+        parser.error(f"--views must be >= 1, got {args.views}")
     return args
 
 
@@ -100,6 +102,7 @@ class SODTask(engine.Task):
 
     monitor = "MAE"
     higher_is_better = False
+    curve_metrics = ("MAE", "maxF")
 
     def __init__(self, num_figures: int = 4) -> None:
         self.num_figures = num_figures
@@ -137,10 +140,14 @@ class SODTask(engine.Task):
         device = next(model.parameters()).device
         samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
         preds = [model(s["views"][None].to(device)).logits[0, 0].sigmoid().cpu().numpy() for s in samples]
-        paths = [save_prediction_figure(out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples],
-                                        [s["mask"].numpy() for s in samples], preds, task="sod",
-                                        names=[s["name"] for s in samples])]
-        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png")
+        aux, view_name = engine.figure_view(dataset)
+        paths = [save_prediction_figure(
+            out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples], [s["mask"].numpy() for s in samples],
+            preds, task="sod", diffs=[view_difference(s["views"][0], s["views"][aux]) for s in samples],
+            diff_title=f"|{view_name} - center|", names=[s["name"] for s in samples],
+            title=f"test predictions, {engine.tag_title(tag)}")]
+        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png",
+                                     samples[0]["mask"].numpy(), view=aux - 1, view_name=view_name)
         return paths + ([markers] if markers else [])
 
 
@@ -163,6 +170,7 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    started = time.time()
     args = parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -184,10 +192,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     result = engine.fit(args, model, train_set, test_set, task, runtime)
     if runtime.is_main:
         print(engine.report(result, METRIC_KEYS, task.chance))
+        result["summary"] = engine.write_summary(result, METRIC_KEYS, task.chance, time.time() - started, task="sod",
+                                                 model=args.model, representation=args.representation,
+                                                 synthetic=args.synthetic)
+        print("summary: " + json.dumps(result["summary"]))
     if runtime.distributed:
         torch.distributed.destroy_process_group()
     return result
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

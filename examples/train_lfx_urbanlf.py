@@ -16,9 +16,12 @@ upsampled, labels never resized, 255 ignored; mIoU, mAcc and Acc (absent classes
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import sys
+import time
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -30,14 +33,19 @@ from torch.utils.data import DataLoader, Dataset
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when run as a script
 
 from lfx import engine
-from lfx.data import IGNORE_INDEX, RandomScaleCropFlip, UrbanLF
-from lfx.figures import save_model_markers, save_prediction_figure
+from lfx.cli import ArgumentParser, run_main
+from lfx.data import IGNORE_INDEX, URBANLF_CLASSES, RandomScaleCropFlip, UrbanLF
+from lfx.figures import save_model_markers, save_prediction_figure, view_difference
 from lfx.metrics import SegMetrics
 from lfx.synthetic import write_urbanlf
 
 from fopasm.lightfield import VIEW_SETS
 
 SYN_TYPES = 2  # object types of the synthetic scenes: classes = background + 2
+#: The synthetic scenes (``lfx.synthetic.sample_scene`` options): camouflaged (the center view is one
+#: texture), the background at a small disparity, and the two object types nearer by their own depth bands.
+SYN_CLASSES = ("background", "type 1: round, nearer", "type 2: elongated, nearest")
+SCENE = {"background_disparity": (0.5, 1.0), "background_sign": 1.0, "type_gaps": ((2.5, 3.5), (4.5, 5.5))}
 # Recipes: real data follows CMNeXt/CMX on UrbanLF (architecture.md §3.4, §7.6); the synthetic one is
 # sized to finish on 2 CPU cores in under 10 minutes, from random initialisation.
 REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr": 6e-5, "warmup_epochs": 10,
@@ -63,13 +71,14 @@ EPILOG = f"""recipes (flags left unset take these):
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=EPILOG,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__.split("\n\n")[0], epilog=EPILOG,
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     engine.add_common_args(parser)
     parser.add_argument("--views", default="cross5", choices=VIEW_SETS,
                         help="sub-aperture view set, center first (cross5 = center + its 4 neighbours)")
     parser.add_argument("--representation", default="sai", help=argparse.SUPPRESS)  # UrbanLF has SAIs only
     args = parser.parse_args(argv)
+    engine.check_args(parser, args)
     synthetic = args.synthetic or args.data_root is None
     args.synthetic = synthetic
     recipe = SYNTHETIC if synthetic else REAL
@@ -80,10 +89,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.num_samples = SYNTHETIC["num_samples"]
     if args.out is None:
         args.out = Path("runs") / ("lfx_urbanlf_syn" if synthetic else "lfx_urbanlf")
-    for name in ("epochs", "batch_size", "eval_every", "num_samples"):
-        value = getattr(args, name)
-        if value is not None and value < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     return args
 
 
@@ -92,9 +97,10 @@ class SegTask(engine.Task):
 
     monitor = "mIoU"
     higher_is_better = True
+    curve_metrics = ("mIoU",)
 
-    def __init__(self, num_classes: int, num_figures: int = 4) -> None:
-        self.num_classes, self.num_figures = num_classes, num_figures
+    def __init__(self, num_classes: int, num_figures: int = 4, class_names: Sequence[str] | None = None) -> None:
+        self.num_classes, self.num_figures, self.class_names = num_classes, num_figures, class_names
         self.chance: dict[str, float] | None = None
 
     def loss(self, logits: Tensor, batch: dict[str, Any]) -> Tensor:
@@ -129,10 +135,15 @@ class SegTask(engine.Task):
         device = next(model.parameters()).device
         samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
         preds = [model(s["views"][None].to(device)).logits[0].argmax(0).cpu().numpy() for s in samples]
-        paths = [save_prediction_figure(out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples],
-                                        [s["label"].numpy() for s in samples], preds, task="seg",
-                                        num_classes=self.num_classes, names=[s["name"] for s in samples])]
-        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png")
+        aux, view_name = engine.figure_view(dataset)
+        paths = [save_prediction_figure(
+            out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples], [s["label"].numpy() for s in samples],
+            preds, task="seg", num_classes=self.num_classes, class_names=self.class_names,
+            diffs=[view_difference(s["views"][0], s["views"][aux]) for s in samples],
+            diff_title=f"|{view_name} - center|", names=[s["name"] for s in samples],
+            title=f"validation predictions, {engine.tag_title(tag)}")]
+        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png",
+                                     samples[0]["label"].numpy(), view=aux - 1, view_name=view_name)
         return paths + ([markers] if markers else [])
 
 
@@ -156,8 +167,8 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
         size = tuple(args.size)
         root = engine.synthetic_root(
             args, runtime, "urbanlf", {"train": args.num_samples, "val": n_val}, size,
-            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, num_types=SYN_TYPES),
-            tag=f"types{SYN_TYPES}")
+            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, num_types=SYN_TYPES, **SCENE),
+            tag=f"types{SYN_TYPES}-{engine.scene_tag(SCENE)}")
         num_classes = 1 + SYN_TYPES
         # zoom 1-1.5x, crop back to the rendered size and h-flip: without it the model memorises the
         # training scenes' textures and stays at chance on new ones
@@ -171,6 +182,7 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
+    started = time.time()
     args = parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -188,14 +200,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"{args.model} MiT-{args.variant}, {len(train_set.coords)} views, {num_classes} classes, "
               f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(val_set)} val samples; "
               f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
-    task = SegTask(num_classes, args.num_figures)
+    task = SegTask(num_classes, args.num_figures, SYN_CLASSES if args.synthetic else URBANLF_CLASSES)
     result = engine.fit(args, model, train_set, val_set, task, runtime)
     if runtime.is_main:
         print(engine.report(result, ("mIoU", "mAcc", "Acc"), task.chance))
+        result["summary"] = engine.write_summary(result, ("mIoU", "mAcc", "Acc"), task.chance, time.time() - started,
+                                                 task="seg", model=args.model, synthetic=args.synthetic)
+        print("summary: " + json.dumps(result["summary"]))
     if runtime.distributed:
         torch.distributed.destroy_process_group()
     return result
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

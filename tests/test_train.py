@@ -67,8 +67,17 @@ def test_checkpoints_metrics_and_figures(tmp_path, cache):
     assert 0 <= records[-1]["mIoU"] <= 100
     assert len(records[-1]["gammas"]) == 4 and all(isinstance(g, float) for g in records[-1]["gammas"])
     pngs = sorted((tmp_path / "figures").glob("*.png"))
-    assert {p.name.split("_")[0] for p in pngs} == {"predictions", "markers"}
+    assert {p.name.split("_")[0].removesuffix(".png") for p in pngs} == {"predictions", "markers", "curves"}
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    from PIL import Image  # every panel at least 96 px a side: 4 columns of the prediction figure, 5 of the markers'
+    assert Image.open(tmp_path / "figures" / "predictions_epoch001.png").size[0] >= 4 * 96
+    assert Image.open(tmp_path / "figures" / "markers_epoch001.png").size[0] >= 5 * 96
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert {"mIoU", "chance_mIoU", "steps", "seconds"} <= set(summary)
+    assert summary["steps"] == 3 and summary["seconds"] > 0
+    assert summary["mIoU"] == pytest.approx(records[-1]["mIoU"])
+    assert 0 < summary["chance_mIoU"] < 100
 
 
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path, cache, monkeypatch):
@@ -97,6 +106,10 @@ def test_sod_script_runs(tmp_path, cache, representation):
     ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
     assert ckpt["config"]["representation"] == representation
     assert (tmp_path / "metrics.jsonl").is_file()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert {"MAE", "maxF", "chance_MAE", "chance_maxF", "steps", "seconds"} <= set(summary)
+    assert summary["chance_maxF"] >= 0 and summary["chance_MAE"] > 0
+    assert (tmp_path / "figures" / "curves.png").is_file()
 
 
 def test_optimizer_groups_and_schedule():
@@ -148,3 +161,51 @@ def test_bf16_autocast_trains_without_nans(tmp_path, cache):
     assert all(torch.isfinite(torch.tensor(r["train_loss"])) for r in records)
     ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
     assert ckpt["step"] == 3 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+
+
+def run_script(script: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(EXAMPLES / script), *args], capture_output=True, text=True,
+                          timeout=300, cwd=cwd)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+def test_command_line_errors_are_one_line_with_exit_status_2(tmp_path):
+    missing = tmp_path / "no_such_root"
+    assert_one_line_error(run_script("train_lfx_urbanlf.py", "--data-root", str(missing), "--out", str(tmp_path / "a")),
+                          "--data-root", str(missing))
+    wrong = tmp_path / "wrong_layout"
+    (wrong / "train" / "Image1").mkdir(parents=True)
+    (wrong / "train" / "Image1" / "photo.jpg").write_bytes(b"not an image")
+    proc = run_script("train_lfx_urbanlf.py", "--data-root", str(wrong), "--out", str(tmp_path / "b"))
+    assert_one_line_error(proc, str(wrong))
+    assert_one_line_error(run_script("train_lfx_dutlf.py", "--data-root", str(wrong), "--out", str(tmp_path / "c")),
+                          str(wrong))
+    # a bad flag combination, and a bad value: argparse's errors in the same one-line form
+    assert_one_line_error(run_script("train_lfx_dutlf.py", "--model", "center", "--gamma-init", "0.5"), "--model center")
+    assert_one_line_error(run_script("train_lfx_urbanlf.py", "--epochs", "0"), "--epochs")
+    # --debug shows the traceback instead
+    proc = run_script("train_lfx_urbanlf.py", "--data-root", str(wrong), "--out", str(tmp_path / "d"), "--debug")
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_a_corrupt_file_is_one_line_naming_it(tmp_path, cache, capsys):
+    from lfx.cli import run_main
+    from lfx.synthetic import write_urbanlf
+
+    root = write_urbanlf(tmp_path / "ulf", {"train": 2, "val": 1}, size=(32, 32), num_types=2)
+    bad = root / "val" / "Image1" / "5_5.png"
+    bad.write_bytes(b"\x89PNG truncated")
+    status = run_main(train_lfx_urbanlf.main, ["--data-root", str(root), "--size", "32", "32", "--batch-size", "2",
+                                               "--epochs", "1", "--variant", "b0", "--out", str(tmp_path / "run"),
+                                               "--num-figures", "1"])
+    err = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()  # progress bars went to stderr too
+    assert status == 2 and err[-1].startswith("error: ") and str(bad) in err[-1], err
+    assert sum(line.startswith("error:") for line in err) == 1 and not any("Traceback" in line for line in err)

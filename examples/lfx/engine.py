@@ -14,6 +14,7 @@ A script supplies a :class:`Task` (loss, evaluation, figures) and calls :func:`f
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -32,6 +33,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from tqdm.auto import tqdm
 
+from .figures import read_metrics, save_curves_figure
 from .synthetic import RENDER_VERSION
 
 __all__ = [
@@ -86,7 +88,8 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--model", choices=("lfx", "cmnext", "center"), default="lfx",
                    help="lfx: CMNeXt + FoP-ASM; cmnext: FoP-ASM off; center: MiT alone on the center view")
     g.add_argument("--variant", default=None, help="MiT size b0..b5 (default b2 on real data, b0 on synthetic)")
-    g.add_argument("--pretrained", type=Path, default=None, help="official SegFormer mit_bX.pth for the camera branch")
+    g.add_argument("--pretrained", type=Path, default=None, help="MiT weights for the camera branch: SegFormer's mit_bX.pth, a transformers "
+                   "nvidia/mit-bX file or save_pretrained folder")
     g.add_argument("--released-cmnext", action="store_true",
                    help="reproduce DELIVER's released CMNeXt, on which the paper's LFX numbers were most likely "
                         "trained: its restore step reshapes the channels-first view maps as channels-last "
@@ -120,7 +123,8 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--threads", type=int, default=1,
                    help="CPU threads per process (default 1: stable on small shared machines; 0 = torch's default)")
     g.add_argument("--eval-every", type=int, default=None, help="evaluate every N epochs (and after the last step)")
-    g.add_argument("--num-figures", type=int, default=4, help="validation samples drawn in the prediction figure")
+    g.add_argument("--num-figures", type=int, default=4, help="validation samples drawn in the prediction figure (0: no prediction/marker figures)")
+    g.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -370,10 +374,14 @@ class Task:
 
     Attributes:
         monitor: the metric that picks ``best.pt`` (e.g. ``"mIoU"``), and ``higher_is_better``.
+        curve_metrics: the validation metrics drawn in ``figures/curves.png``.
+        chance: ``{"chance_<metric>": value}``, the all-background level, once the first evaluation ran.
     """
 
     monitor: str = "loss"
     higher_is_better: bool = False
+    curve_metrics: tuple[str, ...] = ()
+    chance: dict[str, float] | None = None
 
     def loss(self, logits: Tensor, batch: dict[str, Any]) -> Tensor:
         """The task loss of one batch; logits ``(b, k, H, W)`` in float32."""
@@ -550,7 +558,7 @@ def fit(
         if last or (epoch_done and (state.epoch + 1) % args.eval_every == 0):
             state.last_metrics = task.evaluate(model, val_loader, runtime)
             record.update(_scalars(state.last_metrics))
-            if runtime.is_main:
+            if runtime.is_main and getattr(args, "num_figures", 1) > 0:
                 figures = task.save_figures(model, val_set, out / "figures", f"epoch{state.epoch + 1:03d}")
         if epoch_done:
             state.epoch += 1
@@ -567,6 +575,10 @@ def fit(
                 atomic_save(ckpt, out / "best.pt")
             with open(out / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
+            if "epoch" in record and any(k in record for k in task.curve_metrics):
+                figures = [p for p in figures if p.name != "curves.png"] + [save_curves_figure(
+                    out / "figures" / "curves.png", read_metrics(out / "metrics.jsonl"), task.curve_metrics,
+                    task.chance)]
             shown = {k: round(v, 4) for k, v in record.items() if isinstance(v, float)}
             tqdm.write(f"epoch {record['epoch']} step {state.step}: {shown}")
         runtime.barrier()
@@ -711,6 +723,65 @@ def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, spli
     return root
 
 
+def scene_tag(scene: dict[str, Any]) -> str:
+    """A short, stable cache-key part for a synthetic scene's settings (a hash of their repr)."""
+    return "s" + hashlib.sha1(repr(sorted(scene.items())).encode()).hexdigest()[:8]
+
+
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Flag checks both scripts share, before anything is read or written (``parser.error``: exit 2)."""
+    if args.data_root is not None and not Path(args.data_root).is_dir():
+        what = "is a file" if Path(args.data_root).exists() else "does not exist"
+        parser.error(f"--data-root {args.data_root} {what}; expected the dataset's root folder")
+    if args.pretrained is not None and not Path(args.pretrained).exists():
+        parser.error(f"--pretrained {args.pretrained} does not exist; expected a MiT checkpoint (mit_b2.pth, a "
+                     "transformers file or save_pretrained folder)")
+    if args.resume not in (None, "auto") and not Path(args.resume).is_file():
+        parser.error(f"--resume {args.resume} is not a file; expected a last.pt/best.pt of an earlier run")
+    for name in ("epochs", "batch_size", "eval_every", "num_samples", "max_steps"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.lr is not None and not args.lr > 0:
+        parser.error(f"--lr must be > 0, got {args.lr}")
+    if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0):
+        parser.error(f"--gamma-init and --reg-weight set FoP-ASM, which --model {args.model} does not have")
+
+
+def tag_title(tag: str) -> str:
+    """``"epoch007"`` -> ``"after epoch 7"`` (figure titles); other tags as they are."""
+    return f"after epoch {int(tag[5:])}" if tag.startswith("epoch") and tag[5:].isdigit() else tag
+
+
+def figure_view(dataset: Dataset) -> tuple[int, str]:
+    """Which auxiliary input the figures show (its index among the views, >= 1) and its name: the view
+    farthest from the center (largest parallax), or the first focal slice."""
+    base = getattr(dataset, "dataset", dataset)  # through wrappers such as NativeMasks
+    coords = getattr(base, "coords", None)
+    if getattr(base, "representation", "sai") == "fs" or not coords or len(coords) < 2:
+        return 1, "focal slice 1" if getattr(base, "representation", "sai") == "fs" else "aux view 1"
+    (cu, cv) = coords[0]
+    far = max(range(1, len(coords)), key=lambda i: (abs(coords[i][0] - cu) + abs(coords[i][1] - cv), -i))
+    u, v = coords[far]
+    return far, f"view ({u + 1},{v + 1})"
+
+
+def write_summary(result: dict[str, Any], keys: Sequence[str], chance: dict[str, Any] | None,
+                  seconds: float, **extra: Any) -> dict[str, Any]:
+    """Write ``<out>/summary.json``: the final metrics ``keys``, the all-background ``chance_*`` levels on
+    the same split, ``steps`` and ``seconds`` (the whole run), and ``extra`` (e.g. the model); return it."""
+    metrics = result["metrics"]
+    summary = {k: metrics.get(k) for k in keys}
+    summary.update(chance or {})
+    summary.update({"steps": result["step"], "seconds": round(seconds, 1), "best": result["best"], **extra})
+    summary = _scalars(summary)
+    path = Path(result["out"]) / "summary.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, path)
+    return summary
+
+
 def report(result: dict[str, Any], keys: Sequence[str], chance: dict[str, Any] | None = None) -> str:
     """The closing lines a script prints: final metrics, the chance level and where the files are."""
     out = Path(result["out"])
@@ -718,6 +789,6 @@ def report(result: dict[str, Any], keys: Sequence[str], chance: dict[str, Any] |
     if chance:
         lines.append("chance level: " + format_metrics(chance, list(chance)))
     lines.append(f"checkpoints: {out / 'last.pt'}, {out / 'best.pt'} (best {result['best']})")
-    lines.append(f"metrics: {out / 'metrics.jsonl'}")
+    lines.append(f"metrics: {out / 'metrics.jsonl'}, summary: {out / 'summary.json'}")
     lines.append("figures: " + (", ".join(str(p) for p in result["figures"]) or "none"))
     return "\n".join(lines)

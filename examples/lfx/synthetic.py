@@ -30,6 +30,7 @@ import argparse
 import io
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -147,6 +148,7 @@ def sample_scene(
     background_disparity: tuple[float, float] = (1.0, 1.5),
     disparity_gap: tuple[float, float] = (1.5, 2.5),
     background_sign: float | None = None,
+    type_gaps: Sequence[tuple[float, float]] | None = None,
 ) -> Scene:
     """Draw a random layered scene.
 
@@ -160,12 +162,17 @@ def sample_scene(
         background_disparity: range of ``|d|`` of the background; its sign is random.
         background_sign: +1 or -1 to fix the background's sign (the objects are always nearer).
         disparity_gap: range of how much nearer (larger ``d``) each object is than the background.
+        type_gaps: per object type ``k`` (1-based, ``type_gaps[k - 1]``) its own range of the gap to the
+            background, instead of ``disparity_gap``: the types then differ in depth as well as in shape,
+            a difference only the light field shows. None: every type draws from ``disparity_gap``.
 
     Returns:
         A ``Scene``.
     """
     if num_types < 1 or num_objects[0] < 1 or num_objects[0] > num_objects[1]:
         raise ValueError(f"need num_types >= 1 and 1 <= min <= max objects, got {num_types=}, {num_objects=}")
+    if type_gaps is not None and len(type_gaps) != num_types:
+        raise ValueError(f"type_gaps needs one (low, high) range per object type ({num_types}), got {type_gaps!r}")
     h, w = size
     sign = float(rng.choice([-1.0, 1.0]))  # drawn even when fixed, so the other draws stay the same
     if background_sign is not None:
@@ -174,7 +181,15 @@ def sample_scene(
         sign = float(background_sign)
     d_bg = sign * float(rng.uniform(*background_disparity))
     n = int(rng.integers(num_objects[0], num_objects[1] + 1))
-    d_obj = np.sort(d_bg + rng.uniform(*disparity_gap, size=n))  # back to front
+    gaps = rng.uniform(*disparity_gap, size=n)
+    kinds = None
+    if type_gaps is not None:  # each object's type first, then its gap from that type's range
+        kinds = rng.integers(1, num_types + 1, size=n)
+        gaps = np.array([rng.uniform(*type_gaps[k - 1]) for k in kinds])
+    order = np.argsort(gaps, kind="stable")  # back to front
+    d_obj = d_bg + gaps[order]
+    if kinds is not None:
+        kinds = kinds[order]
     reach = max(abs(d_bg), *np.abs(d_obj)) * max(ANGULAR[0] // 2, ANGULAR[1] // 2)
     margin = math.ceil(reach) + 2
     shape = (h + 2 * margin, w + 2 * margin)
@@ -182,8 +197,8 @@ def sample_scene(
     shared = _texture(rng, shape, colour, contrast=1.0)
     layers = [Layer(d_bg, shared, np.ones(shape, np.float32), 0)]
     fractions = rng.dirichlet(np.full(n, 2.0)) * rng.uniform(*area)
-    for d, frac in zip(d_obj, fractions):
-        kind = int(rng.integers(1, num_types + 1))
+    for i, (d, frac) in enumerate(zip(d_obj, fractions)):
+        kind = int(rng.integers(1, num_types + 1)) if kinds is None else int(kinds[i])
         px = max(frac, 0.04) * h * w
         r = math.sqrt(px / math.pi)
         center = (margin + rng.uniform(0.8 * r, h - 0.8 * r), margin + rng.uniform(0.8 * r, w - 0.8 * r))
