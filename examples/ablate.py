@@ -53,6 +53,10 @@ METRICS = {"sod": ("MAE", "Sm", "maxF", "maxE", "meanF", "meanE", "adpF", "adpE"
 LOWER_IS_BETTER = {"MAE"}
 SPLITS = ("test", "holdout")
 HOLDOUT_FRACTION = 0.2
+# --scene strong (synthetic SOD only): the depth contrast of examples/wrap_camouflage.py, objects 3-4.5 px/view in
+# front of a background at +0.5-1 px/view, which small CPU budgets learn; "default" is the renderer's default.
+SCENES = {"default": {}, "strong": {"background_disparity": (0.5, 1.0), "background_sign": 1.0,
+                                    "disparity_gap": (3.0, 4.5)}}
 
 
 @dataclass(frozen=True)
@@ -166,11 +170,26 @@ def _holdout(dataset: Any) -> tuple[list[int], list[int]]:
     return list(range(n - k)), list(range(n - k, n))
 
 
-def _datasets(script: Any, args: argparse.Namespace, runtime: Any, split: str) -> tuple[Any, Any, int, int | None]:
+def _datasets(script: Any, args: argparse.Namespace, runtime: Any, split: str,
+              scene: str = "default") -> tuple[Any, Any, int, int | None]:
     """Training and evaluation sets of the script's recipe, the number of views and of classes."""
+    from lfx import engine
     from torch.utils.data import Subset
 
-    if script.__name__ == "train_lfx_dutlf":
+    if script.__name__ == "train_lfx_dutlf" and args.synthetic and SCENES[scene]:
+        from lfx.data import DUTLFV2, RandomScaleCropFlip
+        from lfx.synthetic import write_dutlf
+
+        size, kwargs = tuple(args.size), SCENES[scene]
+        root = engine.synthetic_root(args, runtime, "dutlf", {"train": args.num_samples,
+                                                              "test": max(4, args.num_samples // 4)}, size,
+                                     lambda r, splits, sz, seed: write_dutlf(r, splits, size=sz, seed=seed, **kwargs),
+                                     tag=scene)
+        common = {"representation": args.representation, "views": args.views, "size": size}
+        train = DUTLFV2(root, "train", transform=RandomScaleCropFlip(scale=(1.0, 1.5), crop=size, label_fill=0),
+                        **common)
+        evaluation, num_views, num_classes = script.NativeMasks(DUTLFV2(root, "test", **common)), args.views, None
+    elif script.__name__ == "train_lfx_dutlf":
         train, evaluation, num_views = script.build_datasets(args, runtime)
         num_classes = None
     else:
@@ -213,7 +232,8 @@ def _paired_model(args: argparse.Namespace, task: str, num_views: int, num_class
         plain = argparse.Namespace(**{**vars(args), "model": "lfx"})
         model = engine.build_model(plain, task, num_views, num_classes, fopasm_stages=(False,) * 4, **options)
     ref, own = reference.state_dict(), model.state_dict()
-    shared = {k: v for k, v in ref.items() if k in own and own[k].shape == v.shape}
+    # gamma is set by the row's gamma_init, not drawn from the seed: it keeps its own value
+    shared = {k: v for k, v in ref.items() if k in own and own[k].shape == v.shape and not k.endswith(".gamma")}
     if args.pretrained is not None:  # the checkpoint's tensors win over the reference's random ones
         shared = {k: v for k, v in shared.items() if not k.startswith("camera.")}
     model.load_state_dict(shared, strict=False)
@@ -235,7 +255,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     runtime = engine.setup_runtime(args.device, args.amp)
-    train, evaluation, num_views, num_classes = _datasets(script, args, runtime, spec["split"])
+    train, evaluation, num_views, num_classes = _datasets(script, args, runtime, spec["split"],
+                                                          spec.get("scene", "default"))
     if spec.get("prepare_only"):
         return {}
     if args.warmup is None:
@@ -250,9 +271,13 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     t0 = time.time()
     result = engine.fit(args, model, train, evaluation, task, runtime)
     metrics = {k: float(v) for k, v in result["metrics"].items() if isinstance(v, (int, float))}
+    records = [json.loads(line) for line in (Path(args.out) / "metrics.jsonl").read_text().splitlines() if line]
+    trajectory = [{k: r.get(k) for k in ("epoch", "step", "gammas", "grad_norm", "fopasm_grad_norm", "gamma_grad")}
+                  for r in records]
     out = {"spec": spec, "metrics": metrics, "steps": result["step"], "seconds": round(time.time() - t0, 1),
            "gammas": model.gammas() if hasattr(model, "gammas") else None, "copied_tensors": copied,
-           "chance": getattr(task, "chance", None), "train_samples": len(train), "eval_samples": len(evaluation)}
+           "chance": getattr(task, "chance", None), "train_samples": len(train), "eval_samples": len(evaluation),
+           "trajectory": trajectory}
     path = Path(args.out) / "result.json"
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(out, indent=1) + "\n")
@@ -286,8 +311,11 @@ def _spec(args: argparse.Namespace, name: str, row: Row, seed: int) -> dict[str,
     if args.max_steps is not None:
         flags += ["--max-steps", str(args.max_steps)]
     flags += [*args.passthrough, *row.flags]
-    return {"task": args.task, "row": name, "seed": seed, "split": args.split, "model": row.model,
+    spec = {"task": args.task, "row": name, "seed": seed, "split": args.split, "model": row.model,
             "options": row.options, "flags": flags}
+    if args.scene != "default":
+        spec["scene"] = args.scene
+    return spec
 
 
 def _finished(spec: dict[str, Any]) -> dict[str, Any] | None:
@@ -335,6 +363,7 @@ def collect(args: argparse.Namespace, rows: dict[str, Row], results: dict[tuple[
             "metrics": {k: [r["metrics"].get(k) for r in recs] for k in keys},
             "gammas": [r.get("gammas") for r in recs],
             "seconds": [r.get("seconds") for r in recs],
+            "trajectory": [r.get("trajectory") for r in recs],
             "model": row.model, "options": row.options, "flags": list(row.flags), "baseline": row.baseline,
             "doc": row.doc,
         }
@@ -342,7 +371,8 @@ def collect(args: argparse.Namespace, rows: dict[str, Row], results: dict[tuple[
             "representation": ("sai+fs" if args.set == "representation" else args.representation)
             if args.task == "sod" else None,
             "split": ("holdout" if args.split == "holdout" else "test" if args.task == "sod" else "val"),
-            "rows": table, "chance": chance, "command": args.command, "passthrough": args.passthrough}
+            "rows": table, "chance": chance, "command": args.command, "passthrough": args.passthrough,
+            "scene": args.scene if args.data_root is None else None}
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -389,10 +419,36 @@ def markdown(data: dict[str, Any]) -> str:
 
         lines.append(f"| {name} | {row['baseline']} | {len(seeds)} | "
                      + " | ".join(paired_ci(pick(row, k), pick(base, k)).format(3, signed=True) for k in keys) + " |")
+    lines += _gamma_dynamics(rows)
     lines += ["", "Rows:", ""] + [f"- `{name}`: {row['doc']}" + (f" (options {row['options']})" if row["options"] else "")
                                   + (f" (flags {' '.join(row['flags'])})" if row["flags"] else "")
                                   for name, row in rows.items()]
     return "\n".join(lines) + "\n"
+
+
+def _gamma_dynamics(rows: dict[str, Any]) -> list[str]:
+    """Per FoP-ASM row: gamma (mean over stages and seeds) and the FoP-ASM blocks' share of the gradient norm
+    (sum over stages of the block norm / the whole model's norm) at the first, middle and last epoch."""
+    out = []
+    for name, row in rows.items():
+        trajs = [t for t in row.get("trajectory") or [] if t and t[0].get("fopasm_grad_norm")]
+        if not trajs:
+            continue
+        n = min(len(t) for t in trajs)
+        picks = sorted({0, n // 2, n - 1})
+        cells = []
+        for i in picks:
+            recs = [t[i] for t in trajs]
+            gamma = [sum(g for g in r["gammas"] if g is not None) / sum(g is not None for g in r["gammas"]) for r in recs]
+            share = [sum(g for g in r["fopasm_grad_norm"] if g is not None) / max(r["grad_norm"], 1e-30) for r in recs]
+            cells.append(f"epoch {recs[0]['epoch']}: gamma {sum(gamma) / len(gamma):+.3f}, "
+                         f"block grad share {sum(share) / len(share):.4f}")
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    if not out:
+        return []
+    return ["", "Gamma's dynamics (mean over stages and seeds; block grad share = sum over stages of the FoP-ASM "
+            "block's gradient norm without gamma / the whole model's gradient norm, mean over the epoch's steps):",
+            "", "| row | first epoch | middle | last |", "|---|---|---|---|", *out]
 
 
 def write_results(args: argparse.Namespace, rows: dict[str, Row], results: dict[tuple[str, int], dict]) -> Path:
@@ -422,6 +478,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--data-root", type=Path, default=None, help="the real dataset (default: the synthetic set)")
     parser.add_argument("--data-cache", type=Path, default=None, help="rendered synthetic sets (default <out>/data)")
     parser.add_argument("--max-steps", type=int, default=None, help="optimizer steps per run (smoke runs)")
+    parser.add_argument("--scene", choices=sorted(SCENES), default="default",
+                        help="synthetic SOD scenes: the renderer's default depth contrast, or strong (objects "
+                             "3-4.5 px/view nearer than a background at +0.5-1 px/view)")
     parser.add_argument("--list", action="store_true", help="print the rows of --set and exit")
     args, passthrough = parser.parse_known_args(argv)
     args.passthrough = [a for a in passthrough if a != "--"]

@@ -109,6 +109,9 @@ def test_rows_share_initialisation_within_a_seed():
         for key, value in models[name].items():
             assert torch.equal(value, lfx[key]), (name, key)
     assert any(k.startswith("fopasm.0.subspace") for k in models["manifold_reg"])
+    args.model = "lfx"  # a row's gamma_init is its own, not copied from the reference
+    started = ablate._paired_model(args, "sod", 5, None, {"gamma_init": 0.5})[0]
+    assert started.gammas() == [0.5] * 4
     # a different seed gives different weights, so the equality above is not vacuous
     other = ablate._paired_model(train_lfx_dutlf.parse_args([*TINY, "--seed", "4"]), "sod", 5, None, {})[0]
     key = "camera.patch_embed.proj.weight"
