@@ -1,10 +1,19 @@
-"""FoP-ASM block (fopasm) against a literal per-view implementation of the paper's equations.
+"""FoP-ASM block (fopasm) against its GEMM floor and against a literal per-view implementation.
 
-    python benchmarks/bench_block.py [--threads 1] [--repeats 7] [--views 5]
+    python benchmarks/bench_block.py [--threads 1] [--repeats 9] [--views 5] [--device cpu|cuda]
 
-Same weights, outputs checked equal, forward time at MiT-B2's four stage shapes for 480x640
-(strides 4/8/16/32), in eval mode without gradients (inference) and in train mode with a backward pass.
-Writes results/block_vs_literal.{md,json}.
+At MiT-B2's four stage shapes for 480x640 (strides 4/8/16/32), batch 1, side by side in one process,
+medians of alternating runs:
+
+- **floor**: the block's own 1x1 projections alone, as GEMMs at the same shapes (W_q, W_down, W_up on
+  the auxiliary views, W_down^S, W_up^S on all S views), on inputs made beforehand; forward, and
+  forward+backward (the GEMMs' input and weight gradients).
+- **fopasm**: the block; forward in eval mode without gradients, forward+backward in train mode
+  (dropout 0.1 on) with gradients of both inputs.
+- **literal**: Sec. III-D word for word, a loop over the views with the same weights (outputs checked
+  equal in eval mode).
+
+Writes results/block_vs_floor.{md,json}.
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ from functools import partial
 
 import torch
 import torch.nn.functional as F
-from _common import machine, markdown_table, time_alternating, write_results
+from _common import machine, markdown_table, sync, time_alternating, write_results
 
 from fopasm import FoPASM
 
@@ -44,7 +53,33 @@ def literal_fopasm(block: FoPASM, center: torch.Tensor, aux: torch.Tensor):
     return outputs[0], torch.stack(outputs[1:], dim=1), loss
 
 
-def profile_table(fn, rows: int = 8) -> str:
+class GemmFloor:
+    """The block's 1x1 projections as GEMMs ``W @ x`` over ``(views, c_in, n)`` inputs made beforehand."""
+
+    def __init__(self, block: FoPASM, views: int, n: int, device: torch.device, grad: bool) -> None:
+        mk, sub = block.marker, block.subspace
+        a = views - 1
+        weights = [mk.proj.weight, mk.down.weight, mk.up.weight, sub.down.weight, sub.up.weight]
+        batches = [a, a, a, views, views]
+        self.weights = [w.detach()[:, :, 0, 0].clone().requires_grad_(grad) for w in weights]
+        self.inputs = [torch.randn(v, w.shape[1], n, device=device).requires_grad_(grad)
+                       for v, w in zip(batches, self.weights)]
+        self.grads = [torch.randn(v, w.shape[0], n, device=device) for v, w in zip(batches, self.weights)]
+
+    def forward(self) -> list[torch.Tensor]:
+        # bmm with the weight broadcast: torch.matmul would transpose and copy a batched x for a 2-d w
+        return [torch.bmm(w.expand(x.shape[0], -1, -1), x) for w, x in zip(self.weights, self.inputs)]
+
+    def train_step(self) -> None:
+        torch.autograd.backward(self.forward(), self.grads)
+
+
+def block_train_step(fn, center, aux, grads) -> None:
+    out = fn(center, aux)
+    torch.autograd.backward([out[0], out[1], out[2]], [grads[0], grads[1], None])
+
+
+def profile_table(fn, rows: int = 10) -> str:
     """Where the time of ``fn()`` goes: the top operators by self CPU time, as a markdown table."""
     fn()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
@@ -56,69 +91,86 @@ def profile_table(fn, rows: int = 8) -> str:
                            for e in events[:rows]])
 
 
-def train_step(fn, center, aux) -> None:
-    out = fn(center, aux)
-    (out[0].mean() + out[1].mean() + out[2]).backward()
+def ms(result: dict, name: str) -> str:
+    return f"{result[name]['median'] * 1e3:.2f}"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--views", type=int, default=5, help="S, the center included")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the same tables on a GPU)")
+    parser.add_argument("--no-literal", action="store_true", help="skip the literal per-view candidate")
+    parser.add_argument("--stages", type=int, nargs="*", default=[1, 2, 3, 4], help="which stages (1..4)")
     parser.add_argument("--compile", action="store_true",
                         help="also time torch.compile(block, fullgraph=True) (inductor) in inference")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
     torch.manual_seed(0)
-    rows, data = [], {"machine": machine(args.threads), "views": args.views, "stages": []}
-    for c, h, w in STAGES:
-        block = FoPASM(c)
+    timing = partial(time_alternating, repeats=args.repeats, device=device)
+    rows, data = [], {"machine": machine(args.threads), "views": args.views, "device": args.device, "stages": []}
+    profiles = {}
+    for c, h, w in [STAGES[i - 1] for i in args.stages]:
+        block = FoPASM(c, device=device)
         with torch.no_grad():
             block.gamma.fill_(0.5)  # a trained-looking block: gamma != 0 so the update is really computed
-        center, aux = torch.randn(1, c, h, w), torch.randn(1, args.views - 1, c, h, w)
+        center = torch.randn(1, c, h, w, device=device)
+        aux = torch.randn(1, args.views - 1, c, h, w, device=device)
         block.eval()
         with torch.no_grad():
             ours, ref = block(center, aux), literal_fopasm(block, center, aux)
             err = max((a - b).abs().max().item() for a, b in zip(ours, ref))
-            candidates = {"fopasm": partial(block, center, aux), "literal": partial(literal_fopasm, block, center, aux)}
+            floor = GemmFloor(block, args.views, h * w, device, grad=False)
+            fwd = {"fopasm": partial(block, center, aux), "floor": floor.forward}
+            if not args.no_literal:
+                fwd["literal"] = partial(literal_fopasm, block, center, aux)
             if args.compile:
                 compiled = torch.compile(block, fullgraph=True)
                 torch.testing.assert_close(compiled(center, aux)[0], ours[0])
-                candidates["compiled"] = partial(compiled, center, aux)
-            infer = time_alternating(candidates, repeats=args.repeats)
-        block.train()
-        block.subspace.drop.p = 0.0  # keep the two paths comparable (dropout draws differ otherwise)
+                fwd["compiled"] = partial(compiled, center, aux)
+            infer = timing(fwd)
+        block.train()  # dropout 0.1 on
         c_req, a_req = center.clone().requires_grad_(), aux.clone().requires_grad_()
-
-        train = time_alternating({"fopasm": partial(train_step, block, c_req, a_req),
-                                  "literal": partial(train_step, partial(literal_fopasm, block), c_req, a_req)},
-                                 repeats=args.repeats)
-        block.subspace.drop.p = 0.1
-        r_inf = infer["literal"]["median"] / infer["fopasm"]["median"]
-        r_tr = train["literal"]["median"] / train["fopasm"]["median"]
-        rows.append([f"{c}x{h}x{w}", f"{infer['fopasm']['median'] * 1e3:.2f}", f"{infer['literal']['median'] * 1e3:.2f}",
-                     f"{r_inf:.2f}x", f"{train['fopasm']['median'] * 1e3:.2f}", f"{train['literal']['median'] * 1e3:.2f}",
-                     f"{r_tr:.2f}x", f"{err:.1e}"])
+        grads = (torch.randn_like(center), torch.randn_like(aux))
+        floor_t = GemmFloor(block, args.views, h * w, device, grad=True)
+        step = {"fopasm": partial(block_train_step, block, c_req, a_req, grads), "floor": floor_t.train_step}
+        if not args.no_literal:
+            step["literal"] = partial(block_train_step, partial(literal_fopasm, block), c_req, a_req, grads)
+        train = timing(step)
+        sync(device)
+        f_ratio = infer["fopasm"]["median"] / infer["floor"]["median"]
+        t_ratio = train["fopasm"]["median"] / train["floor"]["median"]
+        row = [f"{c}x{h}x{w}", ms(infer, "floor"), ms(infer, "fopasm"), f"**{f_ratio:.2f}x**",
+               ms(train, "floor"), ms(train, "fopasm"), f"**{t_ratio:.2f}x**"]
+        if not args.no_literal:
+            row += [ms(infer, "literal"), ms(train, "literal")]
         if args.compile:
-            rows[-1].insert(4, f"{infer['literal']['median'] / infer['compiled']['median']:.2f}x")
-        data["stages"].append({"shape": (c, h, w), "inference": infer, "train": train, "max_abs_diff": err})
-        if (c, h, w) == STAGES[0]:
+            row.append(ms(infer, "compiled"))
+        rows.append(row + [f"{err:.1e}"])
+        data["stages"].append({"shape": (c, h, w), "inference": infer, "train": train, "max_abs_diff": err,
+                               "forward_ratio": f_ratio, "train_ratio": t_ratio})
+        if (c, h, w) == STAGES[0] and device.type == "cpu":
             block.eval()
             with torch.no_grad():
-                profiles = {"fopasm": profile_table(partial(block, center, aux)),
-                            "literal": profile_table(partial(literal_fopasm, block, center, aux))}
+                profiles["forward"] = profile_table(partial(block, center, aux))
+            block.train()
+            profiles["train"] = profile_table(partial(block_train_step, block, c_req, a_req, grads))
         print(rows[-1], flush=True)
-    md = (f"# FoP-ASM block vs the literal per-view equations\n\n{args.views} views (the center and "
-          f"{args.views - 1} auxiliary), batch 1, {args.threads} thread(s), medians of {args.repeats} alternating "
-          f"runs after 2 warm-up runs. Ratio = literal / fopasm (above 1: fopasm is faster).\n\n"
-          + markdown_table(["stage C x H x W", "fopasm fwd ms", "literal fwd ms", "fwd ratio"]
-                           + (["fwd ratio, fopasm compiled"] if args.compile else [])
-                           + ["fopasm fwd+bwd ms", "literal fwd+bwd ms", "fwd+bwd ratio", "max |diff|"], rows)
-          + f"\n\n## Where the time goes (stage 1, {STAGES[0][0]}x{STAGES[0][1]}x{STAGES[0][2]}, inference)\n\n"
-          + "fopasm:\n\n" + profiles["fopasm"] + "\n\nliteral:\n\n" + profiles["literal"]
-          + f"\n\nMachine: `{data['machine']}`\n")
-    print(write_results("block_vs_literal", md, data))
+    header = (["stage C x H x W", "floor fwd ms", "fopasm fwd ms", "fwd / floor (target <= 2)",
+               "floor fwd+bwd ms", "fopasm fwd+bwd ms", "fwd+bwd / floor (target <= 3)"]
+              + ([] if args.no_literal else ["literal fwd ms", "literal fwd+bwd ms"])
+              + (["fopasm compiled fwd ms"] if args.compile else []) + ["max |diff| vs literal"])
+    md = (f"# FoP-ASM block vs its GEMM floor\n\n{args.views} views (the center and {args.views - 1} auxiliary), "
+          f"batch 1, device {args.device}, {args.threads} thread(s), medians of {args.repeats} alternating runs "
+          "after 2 warm-up runs. Floor: the block's five 1x1 projections alone as GEMMs at the same shapes. "
+          "Forward: eval mode, no gradients; fwd+bwd: train mode (dropout 0.1), gradients of the inputs and "
+          "weights.\n\n" + markdown_table(header, rows))
+    for name, table in profiles.items():
+        md += f"\n\n## Where the time goes (stage 1, {name})\n\n" + table
+    md += f"\n\nMachine: `{data['machine']}`\n"
+    print(write_results("block_vs_floor", md, data))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """Properties of the FoP-ASM core against the paper's equations (LFX, Sec. III-D)."""
 
+import copy
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import fopasm
@@ -26,30 +27,78 @@ def randomize(block, seed=0):
     return block
 
 
+# The rewrite's guard: the core properties run at least 100 examples whatever the profile says.
+core = settings(max_examples=max(100, settings.default.max_examples))
 shapes = st.tuples(st.integers(1, 3), st.integers(0, 4), st.integers(1, 12), st.integers(1, 7), st.integers(1, 7))
 
 
-def naive_block(block, center, aux):
-    """FoP-ASM written from the equations, one view at a time, with explicit concatenations."""
-    tau, mk, sub = block.marker.tau, block.marker, block.subspace
+def naive_block(block, center, aux, keep=None):
+    """FoP-ASM written from the equations, one view at a time, with explicit concatenations.
+
+    ``keep``: optional dropout keep masks ``(center (b, c, h, w), aux (b, a, c, h, w), keep rate)``.
+    """
+    mk, sub = block.marker, block.subspace
     views = [center] + [aux[:, s] for s in range(aux.shape[1])]
     r_star = [center]
     for x in views[1:]:
         d = x - center
         a_s = d.sum(1, keepdim=True) / d.shape[1]
-        p_s = tau * torch.log(torch.exp(d / tau).sum(1, keepdim=True))
-        phi = a_s + p_s if mk.merge == "add" else torch.cat([a_s, p_s], 1)
+        p_s = mk.tau * torch.log(torch.exp(d / mk.tau).sum(1, keepdim=True))
+        pools = [t for t, on in ((a_s, mk.mean_pool), (p_s, mk.lse_pool)) if on]
+        phi = pools[0] if len(pools) == 1 else (a_s + p_s if mk.merge == "add" else torch.cat([a_s, p_s], 1))
         z = F.conv2d(phi, mk.proj.weight, mk.proj.bias)
         h = F.gelu(F.conv2d(torch.cat([z, x], 1), mk.down.weight, mk.down.bias))
         r_star.append(F.conv2d(h, mk.up.weight, mk.up.bias))
+    masks = [None] * len(views) if keep is None else \
+        [keep[0]] + [keep[1][:, s] for s in range(aux.shape[1])]
     out, loss = [], 0.0
-    for x, r in zip(views, r_star):
-        r_s = F.conv2d(F.conv2d(r, sub.down.weight, sub.down.bias), sub.up.weight, sub.up.bias)
-        out.append(x + sub.gamma * r_s)
+    for i, (x, r, m) in enumerate(zip(views, r_star, masks)):
+        if not sub.project:
+            r_s = r
+            if i == 0:
+                out.append(x)
+                continue
+        else:
+            r_s = F.conv2d(F.conv2d(r, sub.down.weight, sub.down.bias), sub.up.weight, sub.up.bias)
+        r_drop = r_s if m is None else r_s * m / keep[2]
+        out.append(x + sub.gamma * r_drop)
         loss = loss + ((r - r_s) ** 2).sum()
     n = len(views) * center[0].numel() * center.shape[0]
     aux_out = torch.stack(out[1:], 1) if len(out) > 1 else aux
-    return out[0], aux_out, loss / n
+    loss = loss / n * (block.reg.weight if block.reg is not None else 0.0)
+    return out[0], aux_out, torch.as_tensor(loss, dtype=center.dtype)
+
+
+def reference_grads(block, center, aux, keep=None):
+    """The same for the naive reference, with the block's parameters' gradients appended."""
+    params = list(block.parameters())
+    center, aux = center.clone().requires_grad_(), aux.clone().requires_grad_()
+    out = naive_block(block, center, aux, keep)
+    g = torch.Generator().manual_seed(0)
+    gc, ga = (torch.randn(t.shape, generator=g).to(t.dtype) for t in out[:2])
+    loss = (out[0] * gc).sum() + (out[1] * ga).sum() + 3.0 * out[2]
+    return [t.detach() for t in out], torch.autograd.grad(loss, [center, aux] + params, allow_unused=True)
+
+
+def block_grads(block, center, aux):
+    params = list(block.parameters())
+    center, aux = center.clone().requires_grad_(), aux.clone().requires_grad_()
+    out = block(center, aux)
+    g = torch.Generator().manual_seed(0)
+    gc, ga = (torch.randn(t.shape, generator=g).to(t.dtype) for t in out[:2])
+    loss = (out[0] * gc).sum() + (out[1] * ga).sum() + 3.0 * out[2]
+    return [t.detach() for t in out], torch.autograd.grad(loss, [center, aux] + params, allow_unused=True)
+
+
+def assert_all_close(got, want, scaled=None, **tol):
+    """assert_close on each pair; ``scaled=eps``: ``|got - want| <= eps * max(1, max|want|)`` per tensor instead."""
+    for i, (a, b) in enumerate(zip(got, want)):
+        if a is None or b is None:
+            assert (a is None or not a.abs().sum()) and (b is None or not b.abs().sum()), i
+            continue
+        if scaled is not None:
+            tol = dict(rtol=0.0, atol=scaled * max(1.0, b.abs().max().item() if b.numel() else 1.0))
+        torch.testing.assert_close(a, b.to(a.dtype), **tol, msg=lambda m, i=i: f"tensor {i}: {m}")
 
 
 @given(shapes, st.integers(0, 2**16))
@@ -69,16 +118,71 @@ def test_gamma_zero_is_exact_identity(shape, seed):
     assert torch.equal(out.center, center) and torch.equal(out.aux, aux)
 
 
-@given(shapes, st.integers(0, 2**16), st.sampled_from(["add", "cat"]))
-def test_matches_naive_per_view_reference(shape, seed, merge):
+ABLATIONS = [{}, dict(merge="cat"), dict(mean_pool=False), dict(lse_pool=False), dict(merge="cat", lse_pool=False),
+             dict(manifold=False), dict(regularization=False), dict(reg_weight=0.5), dict(bias=False)]
+
+
+@core
+@given(shapes, st.integers(0, 2**16), st.sampled_from(ABLATIONS), st.booleans())
+def test_matches_naive_per_view_reference(shape, seed, options, train):
+    """Outputs, loss and every gradient equal the per-view equations (float64, dropout off)."""
     b, a, c, h, w = shape
-    block = randomize(FoPASM(c, merge=merge, dtype=torch.float64), seed).eval()
+    block = randomize(FoPASM(c, drop=0.0, dtype=torch.float64, **options), seed).train(train)
     center, aux = randn(seed, b, c, h, w), randn(seed + 1, b, a, c, h, w)
-    out = block(center, aux)
-    ref_c, ref_a, ref_loss = naive_block(block, center, aux)
-    torch.testing.assert_close(out.center, ref_c)
-    torch.testing.assert_close(out.aux, ref_a)
-    torch.testing.assert_close(out.reg_loss, ref_loss)
+    got, got_grads = block_grads(block, center, aux)
+    want, want_grads = reference_grads(block, center, aux)
+    assert_all_close(got, want)
+    assert_all_close(got_grads, want_grads)
+
+
+@core
+@given(st.integers(1, 2), st.integers(0, 4), st.sampled_from([8, 32, 64]), st.integers(1, 9), st.integers(0, 2**16),
+       st.sampled_from([0.0, 0.1, 0.5]))
+def test_float32_matches_reference_with_dropout(b, a, c, hw, seed, drop):
+    """float32 to 1e-5 of each tensor's scale, dropout on: the reference uses the block's own keep masks.
+
+    The reference runs in float64 on the same float32 values, so the error measured is fopasm's own
+    (the previous release was up to 1.7e-5 off by the same measure).
+    """
+    from fopasm._ops import dropout_keep_mask
+
+    block = randomize(FoPASM(c, drop=drop), seed).train()
+    center, aux = randn(seed, b, c, hw, hw + 1, dtype=torch.float32), randn(seed + 1, b, a, c, hw, hw + 1,
+                                                                               dtype=torch.float32)
+    keep = None
+    if drop > 0:
+        torch.manual_seed(seed)
+        keep_aux, rate = dropout_keep_mask(aux.flatten(0, 1).flatten(-2).shape, drop, aux.device)
+        keep_c, _ = dropout_keep_mask(center.flatten(-2).shape, drop, aux.device)
+        keep = (keep_c.view_as(center).float(), keep_aux.view_as(aux).float(), rate)
+        torch.manual_seed(seed)
+    got, got_grads = block_grads(block, center, aux)
+    # The reference in float64 from the same float32 values: the error measured is fopasm's alone.
+    ref = copy.deepcopy(block).double()
+    keep = None if keep is None else (keep[0].double(), keep[1].double(), keep[2])
+    want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
+    assert_all_close(got, want, scaled=1e-5)
+    assert_all_close(got_grads, want_grads, scaled=1e-5)
+
+
+def test_dropout_drops_the_residual_at_rate_p():
+    block = randomize(FoPASM(16, drop=0.3), 0).train()
+    x, y = torch.randn(2, 16, 20, 20), torch.randn(2, 3, 16, 20, 20)
+    out = block(x, y)
+    dropped = (out.aux == y).float().mean().item()
+    assert abs(dropped - 0.3) < 0.01, dropped
+    assert torch.equal(block.eval()(x, y).aux, block(x, y).aux)  # eval: no dropout, deterministic
+
+
+@pytest.mark.parametrize("options", ABLATIONS[:6])
+def test_channels_last_inputs_give_the_same_result(options):
+    """NHWC stage layouts (wrap hands them over as permuted views): same values, no layout assumption."""
+    block = randomize(FoPASM(16, drop=0.0, **options), 1).train()
+    x, y = torch.randn(2, 16, 5, 7), torch.randn(2, 3, 16, 5, 7)
+    x_cl = x.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    y_cl = y.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    assert_all_close(block_grads(block, x_cl, y_cl)[1], block_grads(block, x, y)[1], rtol=1e-5, atol=1e-6)
+    assert_all_close(block(x_cl, y_cl), block(x, y), rtol=1e-5, atol=1e-6)
 
 
 @given(shapes, st.integers(0, 2**16))
@@ -148,34 +252,52 @@ def test_regularization_weight_and_normalisation():
     assert torch.isclose(SubspaceRegularization(weight=0.5)(r_star, r_proj), torch.tensor(0.5 * (n + 3) / n))
 
 
+def printed_macs(block, a, n):
+    """Multiply-accumulates of the equations as printed: W_q, W_down, W_up per auxiliary view, the subspace per view."""
+    mk, sub = block.marker, block.subspace
+    marker = mk.proj.in_channels * mk.embed_dim + mk.down.in_channels * mk.hidden_dim + mk.hidden_dim * mk.channels
+    return a * n * marker + (a + 1) * n * 2 * sub.channels * sub.rank
+
+
 def test_parameters_and_macs_reproduce_the_paper():
     from torch.utils.flop_counter import FlopCounterMode
     paper = {64: 3.52e3, 128: 11.10e3, 320: 66.06e3, 512: 167e3}
     sizes = {64: (120, 160), 128: (60, 80), 320: (30, 40), 512: (15, 20)}
-    total, macs = 0, 0
+    total, macs, computed = 0, 0, 0
     for c, expected in paper.items():
         block = FoPASM(c).eval()
         n = sum(p.numel() for p in block.parameters())
         assert abs(n - expected) / expected < 0.03, (c, n)
         total += n
         h, w = sizes[c]
+        macs += printed_macs(block, 4, h * w)
         with FlopCounterMode(display=False) as counter:
             block(torch.zeros(1, c, h, w), torch.zeros(1, 4, c, h, w))
-        macs += counter.get_total_flops() / 2
+        computed += counter.get_total_flops() / 2
     assert abs(total - 0.248e6) / 0.248e6 < 0.02, total
     assert abs(macs - 1.043e9) / 1.043e9 < 0.05, macs
+    # fopasm computes the same maps with fewer: W_q folded into W_down, the residuals kept factored.
+    assert computed < 0.8 * macs, (computed, macs)
 
 
-def test_gradcheck_float64():
-    block = randomize(FoPASM(4, embed_dim=3, rank=2, drop=0.0, dtype=torch.float64), 1)
+@pytest.mark.parametrize("options", ABLATIONS + [dict(marker_lowpass=3), dict(residual_lowpass=3), dict(marker=False)])
+def test_gradcheck_float64(options):
+    block = randomize(FoPASM(4, embed_dim=3, rank=2, drop=0.0, dtype=torch.float64, **options), 1)
     center = randn(0, 1, 4, 3, 2).requires_grad_()
     aux = randn(1, 1, 2, 4, 3, 2).requires_grad_()
+    params = [p for p in block.parameters()]
 
-    def f(center, aux):
+    def f(center, aux, *weights):  # the weights are the block's own tensors: gradcheck perturbs them in place
         out = block(center, aux)
         return out.center, out.aux, out.reg_loss
 
-    assert torch.autograd.gradcheck(f, (center, aux))
+    assert torch.autograd.gradcheck(f, (center, aux, *params))
+
+
+def test_gradcheck_angular_marker():
+    center, aux = randn(0, 2, 5, 3, 2).requires_grad_(), randn(1, 2, 3, 5, 3, 2).requires_grad_()
+    for merge in ("add", "cat"):
+        assert torch.autograd.gradcheck(lambda c, a: angular_marker(c, a, merge=merge), (center, aux))
 
 
 def test_gradients_reach_every_parameter():
@@ -202,6 +324,16 @@ def test_compile_fullgraph_equals_eager():
     compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
     for got, want in zip(compiled(x, y), block(x, y)):
         torch.testing.assert_close(got, want)
+
+
+def test_compile_fullgraph_training_equals_eager():
+    """The fused autograd Functions trace: forward and backward under torch.compile(fullgraph=True)."""
+    block = randomize(FoPASM(16, drop=0.0), 2).train()
+    x, y = torch.randn(2, 16, 6, 7), torch.randn(2, 3, 16, 6, 7)
+    compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
+    got, want = block_grads(compiled, x, y), block_grads(block, x, y)
+    assert_all_close(got[0], want[0])
+    assert_all_close(got[1], want[1])
 
 
 def test_export_succeeds():

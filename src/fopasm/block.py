@@ -127,13 +127,24 @@ class FoPASM(nn.Module):
         return self._forward(center, aux)
 
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
+        if self.marker is not None and self.subspace.lowpass <= 1:
+            # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
+            hidden = self.marker.hidden(center, aux)
+            new_center, new_aux, sse = self.subspace.forward_factored(center, aux, hidden, self.marker.up.weight[:, :, 0, 0],
+                                                                      self.marker.up.bias)
+            if self.reg is None or sse is None:
+                return FoPASMOutput(new_center, new_aux, self._zero_loss(center))
+            return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))
         residuals = aux if self.marker is None else self.marker(center, aux)
         out = self.subspace(center, aux, residuals)
-        if self.reg is None:  # the dtype the loss has when on: float32, or float64 for float64 features
-            reg_loss = center.new_zeros((), dtype=torch.float64 if center.dtype == torch.float64 else torch.float32)
-        else:
-            reg_loss = self.reg(out.r_star, out.r_proj)
-        return FoPASMOutput(out.center, out.aux, reg_loss)
+        if self.reg is None:
+            return FoPASMOutput(out.center, out.aux, self._zero_loss(center))
+        return FoPASMOutput(out.center, out.aux, self.reg(out.r_star, out.r_proj))
+
+    @staticmethod
+    def _zero_loss(center: Tensor) -> Tensor:
+        """The dtype the loss has when on: float32, or float64 for float64 features."""
+        return center.new_zeros((), dtype=torch.float64 if center.dtype == torch.float64 else torch.float32)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, marker={self.marker is not None}, regularization={self.reg is not None}"

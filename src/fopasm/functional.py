@@ -11,11 +11,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._errors import FoPASMError
+from ._ops import ChannelPool
 
 __all__ = ["angular_marker", "avg_lowpass", "check_kernel", "check_views", "subspace_loss"]
 
 _MERGES = ("add", "cat")
-_EXP_FLOOR = -80.0  # exp(-80) = 1.8e-35 is still a normal float32
 
 
 def check_views(center: Tensor, aux: Tensor, channels: int | None = None) -> None:
@@ -85,7 +85,8 @@ def angular_marker(
     The log-sum-exp is evaluated as ``m + tau * log(sum_c(exp((D - m) / tau)))`` with ``m = max_c D``:
     every exponent is <= 0, so it is finite for any finite ``D`` in every floating dtype (``D / tau``
     alone overflows float16 for ``|D| > 4.6e3``). Exponents are floored at -80, where a term is
-    below float32 and float64 resolution against the largest term (1); see the comment in the code.
+    below float32 and float64 resolution against the largest term (1); see :mod:`fopasm._ops`. ``D``
+    and the exponentials are not kept for backward: it recomputes them from the inputs.
 
     Args:
         center: ``(b, c, h, w)`` center-view feature X_c.
@@ -112,21 +113,14 @@ def angular_marker(
     if not (mean_pool or lse_pool):
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
-    # expand_as: the same values as broadcasting, but a faster elementwise kernel on CPU.
-    d = avg_lowpass(aux - center.unsqueeze(1).expand_as(aux), lowpass)
-    parts = []
-    if mean_pool:
-        parts.append(d.mean(dim=2, keepdim=True))
-    if lse_pool:
-        m = d.amax(dim=2, keepdim=True)
-        # In place on one temporary. The clamp keeps exp() out of subnormal results, which x86 computes
-        # up to 70x slower; a term below e^-80 of the largest one (which contributes 1) is below
-        # float32 and float64 resolution, so the sum is unchanged.
-        e = torch.sub(d, m).mul_(1.0 / tau).clamp_(min=_EXP_FLOOR).exp_()
-        parts.append(m + tau * torch.log(e.sum(dim=2, keepdim=True)))
-    if len(parts) == 1:
-        return parts[0]
-    return parts[0] + parts[1] if merge == "add" else torch.cat(parts, dim=2)
+    if lowpass > 1:
+        x, x1 = avg_lowpass(aux - center.unsqueeze(1), lowpass).flatten(-2), None
+    else:  # D = X_s - X_c is formed inside the pooling and never kept for backward
+        x, x1 = aux.flatten(-2), center.flatten(-2).unsqueeze(1)
+    pooled = ChannelPool.apply(x, x1, float(tau), mean_pool, lse_pool)  # (b, a, m, h*w)
+    if mean_pool and lse_pool and merge == "add":
+        pooled = pooled[..., :1, :] + pooled[..., 1:, :]
+    return pooled.unflatten(-1, aux.shape[-2:])
 
 
 def subspace_loss(r_star: Tensor, r_proj: Tensor) -> Tensor:

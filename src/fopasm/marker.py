@@ -12,11 +12,10 @@ For every auxiliary view s = 2..S, with weights shared across views:
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
-from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
+from ._ops import MarkerHidden, proj
 from .functional import angular_marker, check_kernel, check_views
 
 __all__ = ["FoPMarker", "check_marker_options"]
@@ -111,20 +110,39 @@ class FoPMarker(nn.Module):
         return angular_marker(center, aux, tau=self.tau, merge=self.merge, lowpass=self.lowpass,
                               mean_pool=self.mean_pool, lse_pool=self.lse_pool)
 
-    def forward(self, center: Tensor, aux: Tensor) -> Tensor:
-        check_views(center, aux, self.channels)
-        b = aux.shape[0]
-        # Views are folded into the batch: one set of weights, any number of views, no loop.
-        phi = rearrange(self.angular_marker(center, aux), "b a m h w -> (b a) m h w")
-        x = rearrange(aux, "b a c h w -> (b a) c h w")
-        # W_down([Z, X]) with Z = W_q(Phi), split by input channels: W_down^x X + (W_down^z W_q) Phi + bias.
-        # The same map as the equation without materialising Z or the concatenation; Phi has 1-2 channels,
-        # so folding W_q costs nothing and saves two passes over a (b*a, d, h, w) tensor.
-        w_z, w_x = self.down.weight[:, : self.embed_dim, 0, 0], self.down.weight[:, self.embed_dim:]
-        w_phi = (w_z @ self.proj.weight[:, :, 0, 0])[..., None, None]
+    def _folded_weights(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``W_down([Z, X])`` with ``Z = W_q(Phi)``, split by input channels: ``w_x X + w_phi Phi + bias``.
+
+        The same map as the equation without materialising Z or the concatenation; Phi has 1-2 channels,
+        so folding W_q costs nothing and saves two passes over a ``(b*a, d, h, w)`` tensor.
+        """
+        w_z, w_x = self.down.weight[:, : self.embed_dim, 0, 0], self.down.weight[:, self.embed_dim:, 0, 0]
+        w_phi = w_z @ self.proj.weight[:, :, 0, 0]
         bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
-        h = F.conv2d(x, w_x.contiguous(), bias) + F.conv2d(phi, w_phi)
-        return rearrange(self.up(self.act(h)), "(b a) c h w -> b a c h w", b=b)
+        return w_x, w_phi, bias
+
+    def hidden(self, center: Tensor, aux: Tensor) -> Tensor:
+        """``g_s = act(W_down([Z_s, X_s]))`` of every auxiliary view, pixels flattened: ``(b, a, hidden_dim, h*w)``.
+
+        The residual is ``r_s = W_up g_s``; :class:`~fopasm.FoPASM` keeps it in this factored form.
+        """
+        check_views(center, aux, self.channels)
+        w_x, w_phi, bias = self._folded_weights()
+        x, x1 = aux.flatten(-2), center.flatten(-2)
+        if self.lowpass > 1:  # the low-pass acts on D itself: pool the materialised D
+            phi = self.angular_marker(center, aux).flatten(-2)
+            h = proj(w_x, x) + proj(w_phi, phi)
+            h = h if bias is None else h + bias[:, None]
+        else:
+            h = MarkerHidden.apply(x, x1, w_x, w_phi, bias, self.tau, self.mean_pool, self.lse_pool,
+                                   w_phi.shape[1] == 2)
+        return self.act(h)
+
+    def forward(self, center: Tensor, aux: Tensor) -> Tensor:
+        g = self.hidden(center, aux)
+        r = proj(self.up.weight[:, :, 0, 0], g)
+        r = r if self.up.bias is None else r + self.up.bias[:, None]
+        return r.unflatten(-1, aux.shape[-2:])
 
     def extra_repr(self) -> str:
         return (f"channels={self.channels}, embed_dim={self.embed_dim}, hidden_dim={self.hidden_dim}, "

@@ -16,6 +16,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
+from ._ops import AffineUpdate, proj
 from .functional import avg_lowpass, check_kernel, check_views, subspace_loss
 
 __all__ = ["ManifoldSubspace", "SubspaceOutput", "SubspaceRegularization"]
@@ -111,6 +112,48 @@ class ManifoldSubspace(nn.Module):
         return SubspaceOutput(torch.addcmul(center, self.gamma, r_tilde[:, 0]),
                               torch.addcmul(aux, self.gamma, r_tilde[:, 1:]), r_star, r_proj)
 
+    def forward_factored(
+        self, center: Tensor, aux: Tensor, hidden: Tensor, up_weight: Tensor, up_bias: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`forward` for residuals given factored, ``r_s = up_weight @ hidden_s + up_bias``.
+
+        The same update without materialising ``r*``, ``r^S`` or ``r* - r^S`` of the auxiliary views:
+        ``W_down^S r_s = (W_down^S up_weight) hidden_s + W_down^S up_bias`` is a product of small
+        matrices, and ``||r_s - r^S_s||^2`` summed over pixels is a quadratic form in the Gram matrix
+        of ``hidden`` (rank ``hidden_dim``, so it costs a GEMM of ``hidden_dim^2`` per pixel).
+
+        Args:
+            center: ``(b, c, h, w)``; aux: ``(b, a, c, h, w)``.
+            hidden: ``(b, a, m, h*w)``, the marker's hidden features (:meth:`FoPMarker.hidden`).
+            up_weight: ``(c, m)``; up_bias: ``(c,)`` or None.
+
+        Returns:
+            ``(center_hat, aux_hat, sse)``: the updated views and ``||r* - r^S||_F^2`` summed over the
+            batch, views and pixels (None when ``project=False``).
+        """
+        check_views(center, aux, self.channels)
+        x1, x, g = center.flatten(-2), aux.flatten(-2).flatten(0, 1), hidden.flatten(0, 1)
+        p = self.drop.p if self.training else 0.0
+        if self.lowpass > 1:
+            raise FoPASMError("forward_factored does not apply the residual low-pass; use forward()")
+        if not self.project:
+            aux_hat = AffineUpdate.apply(x, g, up_weight, up_bias, self.gamma, p)
+            return center, aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), None
+        w_d, b_d = self.down.weight[:, :, 0, 0], self.down.bias
+        w_u, b_u = self.up.weight[:, :, 0, 0], self.up.bias
+        m = w_d @ up_weight  # (k, m): W_down^S composed with the marker's W_up
+        z0 = _affine(w_d, up_bias, b_d)  # W_down^S up_bias + b_down^S, or None
+        z = proj(m, g)
+        z = z if z0 is None else z + z0[:, None].to(z.dtype)
+        z1 = proj(w_d, x1)
+        z1 = z1 if b_d is None else z1 + b_d[:, None].to(z1.dtype)
+        aux_hat = AffineUpdate.apply(x, z, w_u, b_u, self.gamma, p)
+        center_hat = AffineUpdate.apply(x1, z1, w_u, b_u, self.gamma, p)
+        sse = _center_sse(x1, z1, w_u, b_u) + _factored_sse(g, up_weight - w_u @ m,
+                                                             _bias_error(up_bias, w_u, z0, b_u))
+        return (center_hat.unflatten(-1, center.shape[-2:]),
+                aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), sse)
+
     def extra_repr(self) -> str:
         return f"channels={self.channels}, rank={self.rank}, lowpass={self.lowpass}, project={self.project}"
 
@@ -138,3 +181,46 @@ class SubspaceRegularization(nn.Module):
 
     def extra_repr(self) -> str:
         return f"weight={self.weight}"
+
+
+def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
+    """``w @ v + b`` with either vector possibly absent (None when both are)."""
+    if v is None:
+        return b
+    return w @ v if b is None else w @ v + b
+
+
+def _bias_error(up_bias: Tensor | None, w_u: Tensor, z0: Tensor | None, b_u: Tensor | None) -> Tensor | None:
+    """The constant part of ``r_s - r^S_s``: ``up_bias - W_up^S z0 - b_up^S``."""
+    parts = [t for t in (up_bias, None if z0 is None else -(w_u @ z0), None if b_u is None else -b_u) if t is not None]
+    return None if not parts else sum(parts[1:], parts[0])
+
+
+def _loss_dtype(t: Tensor) -> torch.dtype:
+    return torch.float64 if t.dtype == torch.float64 else torch.float32
+
+
+def _factored_sse(g: Tensor, e: Tensor, f: Tensor | None) -> Tensor:
+    """``sum_{views, pixels} ||e @ g + f||^2`` from the Gram matrix of ``g``: ``(B, m, n)``, ``e``: ``(c, m)``.
+
+    ``<e^T e, G> + 2 (e^T f) . sum(g) + B n ||f||^2`` with ``G = sum g g^T``; in float32 at least
+    (autocast off), so a bfloat16 Gram matrix cannot cancel to a negative loss.
+    """
+    dt = _loss_dtype(g)
+    with torch.autocast(g.device.type, enabled=False):
+        g, e = g.to(dt), e.to(dt)
+        gram = torch.matmul(g, g.transpose(-1, -2)).sum(0)
+        sse = (e.t() @ e * gram).sum()
+        if f is not None:
+            f = f.to(dt)
+            sse = sse + 2 * (e.t() @ f) @ g.sum((0, 2)) + g.shape[0] * g.shape[2] * (f @ f)
+    return sse
+
+
+def _center_sse(x1: Tensor, z1: Tensor, w_u: Tensor, b_u: Tensor | None) -> Tensor:
+    """``||X_1 - (W_up^S z_1 + b_up^S)||^2`` of the center view (its r*_1 = X_1 is not low-rank)."""
+    dt = _loss_dtype(x1)
+    with torch.autocast(x1.device.type, enabled=False):
+        e = x1.to(dt) - proj(w_u.to(dt), z1.to(dt))
+        e = (e if b_u is None else e - b_u[:, None].to(dt)).flatten()
+        return torch.dot(e, e)
