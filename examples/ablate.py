@@ -482,6 +482,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="synthetic SOD scenes: the renderer's default depth contrast, or strong (objects "
                              "3-4.5 px/view nearer than a background at +0.5-1 px/view)")
     parser.add_argument("--list", action="store_true", help="print the rows of --set and exit")
+    parser.add_argument("--collect", action="store_true",
+                        help="write the results files from the runs finished so far and start none")
     args, passthrough = parser.parse_known_args(argv)
     args.passthrough = [a for a in passthrough if a != "--"]
     args.command = "python examples/ablate.py " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -519,6 +521,10 @@ def main(argv: list[str] | None = None) -> Path | None:
         else:
             results[(spec["row"], spec["seed"])] = done
     print(f"{len(specs)} runs, {len(specs) - len(todo)} already finished, {len(todo)} to go", flush=True)
+    if args.collect:
+        path = write_results(args, rows, results)
+        print(path.with_suffix(".md").read_text())
+        return path
     if todo:  # render the synthetic set once, before runs start in parallel
         subprocess.run([sys.executable, str(Path(__file__).resolve()), "_run",
                         json.dumps({**todo[0], "prepare_only": True})], check=True,

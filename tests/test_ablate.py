@@ -54,6 +54,11 @@ def test_smoke_two_rows_one_seed_writes_both_files_and_resumes(tmp_path, capsys)
     ablate.main(argv)  # finished runs are not rerun
     assert "0 to go" in capsys.readouterr().out
     assert (run / "result.json").stat().st_mtime_ns == stamp
+    # --collect writes the files from what finished and starts nothing (seed 1 never ran)
+    (tmp_path / "ablation_core_sod_sai.json").unlink()
+    ablate.main([*argv[:7], "0", "1", *argv[8:], "--collect"])
+    check_shape(path, ["cmnext", "lfx"], [0], ablate.METRICS["sod"])
+    assert not (tmp_path / "runs" / "sod_sai_test" / "lfx_s1").exists()
 
 
 def test_holdout_split_trains_on_four_fifths_and_scores_the_rest(tmp_path):
