@@ -10,17 +10,16 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 from fopasm import FoPASMError
 
-from .engine import NonFiniteLossError
-
-__all__ = ["ArgumentParser", "EXIT_USAGE", "run_main"]
+__all__ = ["ArgumentParser", "EXIT_USAGE", "add_common_args", "check_args", "run_main"]
 
 EXIT_USAGE = 2
-#: What a user can cause and fix: bad values, missing or unreadable files, a run that diverged.
-USER_ERRORS: tuple[type[BaseException], ...] = (FoPASMError, ValueError, OSError, NonFiniteLossError)
+#: What a user can cause and fix: bad values, missing or unreadable files (a diverged run is added below).
+USER_ERRORS: tuple[type[BaseException], ...] = (FoPASMError, ValueError, OSError)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -46,6 +45,8 @@ def run_main(main: Callable[[Sequence[str] | None], Any], argv: Sequence[str] | 
     Returns:
         The exit status: 0, 2 (a user error) or 130 (interrupted).
     """
+    from .engine import NonFiniteLossError  # engine imports this module
+
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
@@ -56,10 +57,87 @@ def run_main(main: Callable[[Sequence[str] | None], Any], argv: Sequence[str] | 
         print("error: interrupted; the last finished epoch is in <out>/last.pt (continue with --resume)",
               file=sys.stderr)
         return 130
-    except USER_ERRORS as err:
+    except (*USER_ERRORS, NonFiniteLossError) as err:
         if debug:
             raise
         print(f"error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
     return 0
 
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    """Add the flags both scripts share. Defaults left as None are filled per recipe by the script."""
+    g = parser.add_argument_group("data")
+    g.add_argument("--data-root", type=Path, default=None,
+                   help="root of the real dataset; without it (or with --synthetic) a synthetic set is rendered")
+    g.add_argument("--synthetic", action="store_true", help="train on the rendered synthetic set even with --data-root")
+    g.add_argument("--num-samples", type=int, default=None,
+                   help="synthetic training samples (the evaluation split gets a quarter, at least 4)")
+    g.add_argument("--data-seed", type=int, default=0, help="seed of the synthetic scenes (kept apart from --seed)")
+    g.add_argument("--data-cache", type=Path, default=None,
+                   help="where rendered synthetic sets are cached (default <out>/../data)")
+    g.add_argument("--size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="training crop (real data) or rendered size (synthetic)")
+    g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes per rank")
+
+    g = parser.add_argument_group("model")
+    g.add_argument("--model", choices=("lfx", "cmnext", "center"), default="lfx",
+                   help="lfx: CMNeXt + FoP-ASM; cmnext: FoP-ASM off; center: MiT alone on the center view")
+    g.add_argument("--variant", default=None, help="MiT size b0..b5 (default b2 on real data, b0 on synthetic)")
+    g.add_argument("--pretrained", type=Path, default=None, help="MiT weights for the camera branch: SegFormer's mit_bX.pth, a transformers "
+                   "nvidia/mit-bX file or save_pretrained folder")
+    g.add_argument("--released-cmnext", action="store_true",
+                   help="reproduce DELIVER's released CMNeXt, on which the paper's LFX numbers were most likely "
+                        "trained: its restore step reshapes the channels-first view maps as channels-last "
+                        "(bug_compat) and every camera LayerNorm has eps 1e-5. Default: the restore step fixed "
+                        "and official SegFormer's/timm's camera eps (1e-6 in blocks and stage norms)")
+    g.add_argument("--gamma-init", type=float, default=0.0, help="FoP-ASM gamma's initial value (0: identity at init)")
+    g.add_argument("--gamma-lr-mult", type=float, default=1.0, help="learning-rate multiplier of the FoP-ASM gammas")
+    g.add_argument("--gamma-warmup", type=int, default=0, metavar="STEPS",
+                   help="hold the FoP-ASM gammas at --gamma-init for the first STEPS steps (their learning rate 0), "
+                        "so the blocks train before gamma can turn them down")
+    g.add_argument("--reg-weight", type=float, default=1.0, help="lambda of the FoP-ASM subspace regularization")
+
+    g = parser.add_argument_group("optimisation")
+    g.add_argument("--epochs", type=int, default=None, help="training epochs (the schedule spans all of them)")
+    g.add_argument("--max-steps", type=int, default=None,
+                   help="stop after this many optimizer steps in all (smoke tests; the schedule still spans --epochs)")
+    g.add_argument("--batch-size", type=int, default=None, help="samples per step per process")
+    g.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
+    g.add_argument("--weight-decay", type=float, default=0.01, help="AdamW weight decay (never on 1-D parameters)")
+    g.add_argument("--warmup", type=int, default=None, help="linear warm-up iterations before the poly decay")
+    g.add_argument("--clip-grad", type=float, default=0.0, help="gradient-norm clipping (0: off)")
+    g.add_argument("--amp", nargs="?", const="auto", default="off", choices=("off", "auto", "bf16", "fp16"),
+                   help="mixed precision: bare --amp = bf16 on CPU, bf16 (or fp16 + GradScaler) on GPU")
+
+    g = parser.add_argument_group("run")
+    g.add_argument("--out", type=Path, default=None, help="output folder: checkpoints, metrics.jsonl, figures")
+    g.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
+                   help="continue from CKPT (bare --resume: <out>/last.pt)")
+    g.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (under torchrun: LOCAL_RANK's GPU)")
+    g.add_argument("--seed", type=int, default=0, help="seed of initialisation, dropout and data order")
+    g.add_argument("--threads", type=int, default=1,
+                   help="CPU threads per process (default 1: stable on small shared machines; 0 = torch's default)")
+    g.add_argument("--eval-every", type=int, default=None, help="evaluate every N epochs (and after the last step)")
+    g.add_argument("--num-figures", type=int, default=4, help="validation samples drawn in the prediction figure (0: no prediction/marker figures)")
+    g.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
+
+
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Flag checks both scripts share, before anything is read or written (``parser.error``: exit 2)."""
+    if args.data_root is not None and not Path(args.data_root).is_dir():
+        what = "is a file" if Path(args.data_root).exists() else "does not exist"
+        parser.error(f"--data-root {args.data_root} {what}; expected the dataset's root folder")
+    if args.pretrained is not None and not Path(args.pretrained).exists():
+        parser.error(f"--pretrained {args.pretrained} does not exist; expected a MiT checkpoint (mit_b2.pth, a "
+                     "transformers file or save_pretrained folder)")
+    if args.resume not in (None, "auto") and not Path(args.resume).is_file():
+        parser.error(f"--resume {args.resume} is not a file; expected a last.pt/best.pt of an earlier run")
+    for name in ("epochs", "batch_size", "eval_every", "num_samples", "max_steps"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.lr is not None and not args.lr > 0:
+        parser.error(f"--lr must be > 0, got {args.lr}")
+    if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0):
+        parser.error(f"--gamma-init and --reg-weight set FoP-ASM, which --model {args.model} does not have")
