@@ -41,17 +41,21 @@ from lfx.synthetic import write_urbanlf
 
 from fopasm.lightfield import VIEW_SETS
 
-SYN_TYPES = 2  # object types of the synthetic scenes: classes = background + 2
+SYN_TYPES = 1  # object types of the synthetic scenes: classes = background + hidden object
+SYN_CLASSES = ("background", "hidden object")
 #: The synthetic scenes (``lfx.synthetic.sample_scene`` options): camouflaged (the center view is one
-#: texture), the background at a small disparity, and the two object types nearer by their own depth bands.
-SYN_CLASSES = ("background", "type 1: round, nearer", "type 2: elongated, nearest")
-SCENE = {"background_disparity": (0.5, 1.0), "background_sign": 1.0, "type_gaps": ((2.5, 3.5), (4.5, 5.5))}
+#: texture, so it shows nothing of the objects), the background plane at 0.5-1 px/view and 1-3 objects
+#: 2.5-5.5 px/view nearer. In a pilot with two object types told apart by shape and depth band, the
+#: objects were found but their types mostly confused within the CPU budget (val mIoU ~50).
+SCENE = {"background_disparity": (0.5, 1.0), "background_sign": 1.0, "disparity_gap": (2.5, 5.5)}
 # Recipes: real data follows CMNeXt/CMX on UrbanLF (architecture.md §3.4, §7.6); the synthetic one is
 # sized to finish on 2 CPU cores in under 10 minutes, from random initialisation.
 REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr": 6e-5, "warmup_epochs": 10,
         "eval_every": 1}
-SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 40, "batch_size": 8, "lr": 1e-3, "warmup": 40,
-             "eval_every": 5, "num_samples": 160}
+SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 10, "batch_size": 8, "lr": 1e-3, "warmup": 40,
+             "eval_every": 2, "num_samples": 320}
+
+MEASURED = ""
 
 EPILOG = f"""recipes (flags left unset take these):
   real data (--data-root): MiT-{REAL['variant']} (pass --pretrained mit_b2.pth), {REAL['size'][0]}x{REAL['size'][1]}
@@ -59,15 +63,16 @@ EPILOG = f"""recipes (flags left unset take these):
     AdamW lr {REAL['lr']}, weight decay 0.01 (none on 1-D parameters), warm-up {REAL['warmup_epochs']} epochs then
     poly 0.9 per iteration, CE with ignore 255, loss = CE + FoP-ASM reg_loss (lambda = --reg-weight).
   synthetic (no --data-root, or --synthetic): {SYNTHETIC['num_samples']} training + {SYNTHETIC['num_samples'] // 4}
-    validation camouflage scenes at {SYNTHETIC['size'][0]}x{SYNTHETIC['size'][1]}, {1 + SYN_TYPES} classes, MiT-{SYNTHETIC['variant']}
-    from random init, batch {SYNTHETIC['batch_size']}, {SYNTHETIC['epochs']} epochs
-    ({SYNTHETIC['epochs'] * SYNTHETIC['num_samples'] // SYNTHETIC['batch_size']} steps), AdamW lr {SYNTHETIC['lr']}, warm-up {SYNTHETIC['warmup']} steps then poly 0.9,
-    random zoom 1-1.5x + crop + h-flip; validation every {SYNTHETIC['eval_every']} epochs. Expect all-background (mIoU near the chance level
-    printed at the end) for the first few hundred steps (in a feasibility run a center-only model,
-    --model center, stayed there). Measured in a fresh clone and venv on 2 CPU cores (one thread): 414 s
-    after an 83 s install, val mIoU 42.86 against a chance (all-background) level of 26.68; without the
-    zoom/crop it memorised 64 scenes and stayed at chance.
-"""
+    validation camouflage scenes at {SYNTHETIC['size'][0]}x{SYNTHETIC['size'][1]}, views {'cross5'} (the center and its 4 neighbours),
+    {1 + SYN_TYPES} classes ({', '.join(SYN_CLASSES)}). Each scene: a background plane at
+    {SCENE['background_disparity'][0]}-{SCENE['background_disparity'][1]} px/view and 1-3 smooth blobs (12-30% of the image)
+    {SCENE['disparity_gap'][0]}-{SCENE['disparity_gap'][1]} px/view nearer, all layers showing one shared texture: the center view is
+    that texture alone, so only the parallax between views shows the objects. MiT-{SYNTHETIC['variant']} from random init,
+    batch {SYNTHETIC['batch_size']}, {SYNTHETIC['epochs']} epochs ({SYNTHETIC['epochs'] * SYNTHETIC['num_samples'] // SYNTHETIC['batch_size']} steps), AdamW lr {SYNTHETIC['lr']}, warm-up {SYNTHETIC['warmup']} steps then poly 0.9,
+    random zoom 1-1.5x + crop + h-flip; validation every {SYNTHETIC['eval_every']} epochs. The run ends with
+    summary.json and prints the all-background (chance) level beside the final mIoU; --model center
+    (MiT on the center view alone) is the control that cannot see the objects.
+{MEASURED}"""
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -99,7 +99,8 @@ def centre_colours(views: torch.Tensor) -> list[tuple[int, ...]]:
 
 def test_checkpoints_say_task_representation_and_views(checkpoints):
     seg, sai, fs = (spec_of(checkpoints[k]) for k in ("seg", "sai", "fs"))
-    assert (seg.task, seg.representation, seg.num_classes, seg.coords, seg.size) == ("seg", "sai", 3, CROSS5, None)
+    expected = ("seg", "sai", 1 + train_lfx_urbanlf.SYN_TYPES, CROSS5, None)
+    assert (seg.task, seg.representation, seg.num_classes, seg.coords, seg.size) == expected
     assert (sai.task, sai.representation, sai.coords, sai.size) == ("sod", "sai", CROSS5, (32, 32))
     assert (fs.task, fs.representation, fs.slices, fs.size) == ("sod", "fs", [1, 4, 7, 10], (32, 32))
 
