@@ -139,10 +139,11 @@ def test_matches_naive_per_view_reference(shape, seed, options, train):
 @given(st.integers(1, 2), st.integers(0, 4), st.sampled_from([8, 32, 64]), st.integers(1, 9), st.integers(0, 2**16),
        st.sampled_from([0.0, 0.1, 0.5]))
 def test_float32_matches_reference_with_dropout(b, a, c, hw, seed, drop):
-    """float32 to 1e-5 of each tensor's scale, dropout on: the reference uses the block's own keep masks.
+    """float32 to 1e-5 of each tensor's scale (parameter gradients, sums over every pixel, 1e-4), dropout on.
 
-    The reference runs in float64 on the same float32 values, so the error measured is fopasm's own
-    (the previous release was up to 1.7e-5 off by the same measure).
+    The reference uses the block's own keep masks (the same random draws) and runs in float64 on the
+    same float32 values, so the error measured is fopasm's own (without dropout the previous release
+    was up to 1.7e-5 off by the same measure).
     """
     from fopasm._ops import dropout_keep_mask
 
@@ -162,7 +163,8 @@ def test_float32_matches_reference_with_dropout(b, a, c, hw, seed, drop):
     keep = None if keep is None else (keep[0].double(), keep[1].double(), keep[2])
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
     assert_all_close(got, want, scaled=1e-5)
-    assert_all_close(got_grads, want_grads, scaled=1e-5)
+    assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
+    assert_all_close(got_grads[2:], want_grads[2:], scaled=1e-4)  # parameter gradients: sums over every pixel
 
 
 def test_dropout_drops_the_residual_at_rate_p():
@@ -496,3 +498,15 @@ def test_checkpointed_block_gives_the_same_outputs_and_gradients():
         grads.append([out.center.detach(), out.aux.detach()] + [p.grad for p in block.parameters()])
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("mixing", ["channel", "full"])
+def test_view_fusion_is_the_projection_of_mean_and_max(mixing):
+    """The per-channel path computes the grouped 1x1 convolution's map on [mean_i, max_i] without it."""
+    from fopasm.fusion import ViewFusion
+
+    fuse = randomize(ViewFusion(8, mixing=mixing, dtype=torch.float64), 0)
+    center, aux = randn(0, 2, 8, 4, 5), randn(1, 2, 3, 8, 4, 5)
+    pooled = torch.stack([aux.mean(1), aux.amax(1)], 2)  # (b, c, 2, h, w): interleaved per channel
+    pooled = pooled.transpose(1, 2) if mixing == "full" else pooled
+    torch.testing.assert_close(fuse(center, aux), center + fuse.proj(pooled.flatten(1, 2)))

@@ -22,7 +22,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["AffineUpdate", "ChannelPool", "MarkerHidden", "channels_last", "dropout_keep_mask", "like_layout", "proj"]
+__all__ = [
+    "AffineUpdate", "ChannelPool", "MarkerHidden", "SquaredError", "channels_last", "dropout_keep_mask", "like_layout",
+    "over_views", "proj",
+]
 
 _EXP_FLOOR = -80.0  # exp(-80) = 1.8e-35 is still a normal float32
 
@@ -37,6 +40,21 @@ def like_layout(t: Tensor, x: Tensor) -> Tensor:
     if channels_last(x) == channels_last(t):
         return t
     return t.transpose(-1, -2).contiguous().transpose(-1, -2) if channels_last(x) else t.contiguous()
+
+
+def over_views(t: Tensor, fn, *args) -> Tensor:
+    """``fn(t, 1, *args)``, a reduction over the view dim 1, run on ``t`` permuted to its memory order.
+
+    PyTorch allocates a reduction's result contiguous; for channels-last views it then walks the input
+    against its layout, 30-40x slower than the same reduction on the permuted tensor (checked with
+    torch 2.14 on CPU). The result keeps the layout of ``t[:, 0]``.
+    """
+    if t.shape[1] == 0:
+        return fn(t, 1, *args)
+    ref = t.select(1, 0)
+    inner = sorted(range(1, ref.dim()), key=lambda d: ref.stride(d), reverse=True)
+    r = fn(t.permute(0, 1, *[d + 1 for d in inner]), 1, *args)
+    return r.permute(0, *[inner.index(d) + 1 for d in range(1, ref.dim())])
 
 
 def proj(w: Tensor, x: Tensor, out: Tensor | None = None, cl: bool = False) -> Tensor:
@@ -128,7 +146,7 @@ def _pool_grads(x: Tensor, x1: Tensor | None, lse: Tensor | None, tau: float, gr
             gd = e.mul_(grad_p[..., b]) if ga is None else torch.addcmul(ga, e, grad_p[..., b])
         else:
             gd = ga.expand(*x.shape[:-1], b.stop - b.start)
-        gx1 = -gd.sum(dim=1) if need_x1 and x1 is not None else None
+        gx1 = -over_views(gd, torch.sum) if need_x1 and x1 is not None else None
         gx = proj(w_t, grad_h[..., b], out=gd.to(dt)) if w_t is not None else gd.to(dt)
         return gx, gx1
 
@@ -233,12 +251,26 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     return keep.view(shape), 1.0 - drop / 65536
 
 
+def _blockwise(n: int, rows: int, fn, out: Tensor | None) -> Tensor | None:
+    """Run ``fn(pixel_slice)`` over L2-sized pixel blocks, writing each result into ``out`` while hot.
+
+    With one block (small maps, or under ``torch.compile``) the result of ``fn`` is returned as is.
+    """
+    blocks = _pixel_blocks(n, rows)
+    if len(blocks) == 1:
+        return fn(blocks[0])
+    for b in blocks:
+        out[..., b] = fn(b)
+    return out
+
+
 class AffineUpdate(torch.autograd.Function):
     """``x + gamma * Dropout_p(w @ z + bias)`` with ``z`` low-rank: ``(B, c, n)``, ``(B, k, n)`` -> ``(B, c, n)``.
 
     ``w``: ``(c, k)``; ``bias``: ``(c,)`` or None; ``gamma``: 0-dim; ``p``: the dropout rate (0 = off).
     The residual ``w @ z + bias`` is never saved: backward recomputes nothing aux-sized but
-    ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma.
+    ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma. Both
+    directions run block by block over pixels, so the residual and ``mask * dL/dout`` live in cache.
     """
 
     @staticmethod
@@ -248,12 +280,14 @@ class AffineUpdate(torch.autograd.Function):
         w1 = torch.cat([w, bias[:, None]], dim=1) if bias is not None else w
         cl = channels_last(x)  # the result keeps the layout of x (a fresh block is exactly the identity)
         keep, rate = dropout_keep_mask(x.shape, p, x.device, cl) if p > 0 else (None, 1.0)
-        coef = gamma / rate
-        w1c = (w1 * coef).to(z1.dtype)
-        if keep is None:
-            out = proj(w1c, z1, out=x, cl=cl)  # x + w z in the GEMM itself
-        else:
-            out = torch.addcmul(x, proj(w1c, z1, cl=cl), keep.to(x.dtype))
+        w1c = (w1 * (gamma / rate)).to(z1.dtype)
+
+        def block(b: slice) -> Tensor:
+            if keep is None:
+                return proj(w1c, z1[..., b], out=x[..., b], cl=cl)  # x + w z in the GEMM itself
+            return torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype))
+
+        out = _blockwise(x.shape[-1], x[..., :1].numel(), block, torch.empty_like(x))
         ctx.save_for_backward(z1, w1, gamma, keep)
         ctx.rate, ctx.has_bias, ctx.k = rate, bias is not None, z.shape[1]
         return out
@@ -261,12 +295,49 @@ class AffineUpdate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         z1, w1, gamma, keep = ctx.saved_tensors
-        gm = grad if keep is None else grad * keep.to(grad.dtype)
-        q = torch.matmul(gm, z1.transpose(-1, -2).to(gm.dtype)).sum(0)  # (c, k [+1])
         coef = gamma / ctx.rate
+        w_t = (w1[:, : ctx.k] * coef).t()
+        need_z = ctx.needs_input_grad[1]
+        qs = []
+
+        def block(b: slice) -> Tensor | None:
+            gm = grad[..., b] if keep is None else grad[..., b] * keep[..., b].to(grad.dtype)
+            qs.append(torch.matmul(gm, z1[..., b].transpose(-1, -2).to(gm.dtype)).sum(0))  # (c, k [+1])
+            return proj(w_t, gm) if need_z else None
+
+        n = grad.shape[-1]
+        out = grad.new_empty(z1.shape[0], ctx.k, n) if need_z else None
+        grad_z = _blockwise(n, grad[..., :1].numel(), block, out)
+        q = qs[0] if len(qs) == 1 else torch.stack(qs).sum(0)
         grad_w1 = q * coef
-        grad_gamma = (q * w1).sum() / ctx.rate if ctx.needs_input_grad[4] else None
-        grad_z = proj((w1[:, : ctx.k] * coef).t(), gm) if ctx.needs_input_grad[1] else None
-        grad_w = grad_w1[:, : ctx.k]
+        # <w, q>: a sum with much cancellation, so in float64 (the operands are small matrices)
+        grad_gamma = (q.double() * w1.double()).sum().to(gamma.dtype) / ctx.rate if ctx.needs_input_grad[4] else None
         grad_bias = grad_w1[:, ctx.k] if ctx.has_bias else None
-        return grad, grad_z, grad_w, grad_bias, grad_gamma, None
+        return grad, grad_z, grad_w1[:, : ctx.k], grad_bias, grad_gamma, None
+
+
+class SquaredError(torch.autograd.Function):
+    """``||x - (w @ z + bias)||^2`` summed: ``x``: ``(B, c, n)``, ``z``: ``(B, k, n)``; saves no residual.
+
+    Backward recomputes ``e = x - w z - bias`` (one GEMM) instead of keeping it from the forward.
+    """
+
+    @staticmethod
+    def forward(ctx, x, z, w, bias):
+        e = _residual(x, z, w, bias)
+        ctx.save_for_backward(x, z, w, bias)
+        return torch.dot(e.flatten(), e.flatten())
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, z, w, bias = ctx.saved_tensors
+        e = _residual(x, z, w, bias).mul_(2 * grad)
+        grad_z = proj(-w.t(), e) if ctx.needs_input_grad[1] else None
+        grad_w = -torch.matmul(e, z.transpose(-1, -2)).sum(0) if ctx.needs_input_grad[2] else None
+        grad_bias = -e.sum((0, 2)) if bias is not None and ctx.needs_input_grad[3] else None
+        return e, grad_z, grad_w, grad_bias
+
+
+def _residual(x: Tensor, z: Tensor, w: Tensor, bias: Tensor | None) -> Tensor:
+    e = proj(-w, z, out=x)
+    return e if bias is None else e.sub_(bias[:, None].to(e.dtype))

@@ -129,9 +129,9 @@ class FoPASM(nn.Module):
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
-            hidden = self.marker.hidden(center, aux)
-            new_center, new_aux, sse = self.subspace.forward_factored(center, aux, hidden, self.marker.up.weight[:, :, 0, 0],
-                                                                      self.marker.up.bias)
+            mk = self.marker
+            new_center, new_aux, sse = self.subspace.forward_factored(
+                center, aux, mk.hidden(center, aux, activate=False), mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act)
             if self.reg is None or sse is None:
                 return FoPASMOutput(new_center, new_aux, self._zero_loss(center))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))

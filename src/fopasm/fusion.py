@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
+from ._ops import over_views
 
 __all__ = ["ViewFusion"]
 
@@ -75,10 +76,14 @@ class ViewFusion(nn.Module):
                 f"ViewFusion needs center (b, c, h, w) and aux (b, a, c, h, w) with a >= 1 of the same b, c, h, w; "
                 f"got center {tuple(center.shape)} and aux {tuple(aux.shape)}"
             )
-        pooled = torch.stack([aux.mean(dim=1), aux.amax(dim=1)], dim=2)  # (b, c, 2, h, w)
-        if self.mixing == "full":
-            pooled = pooled.transpose(1, 2)  # (b, 2, c, h, w): [mean channels ; max channels]
-        return center + self.proj(pooled.flatten(1, 2))
+        mean, peak = over_views(aux, torch.mean), over_views(aux, torch.amax)
+        if self.mixing == "channel":
+            # Per-channel weights: two multiply-adds on the (b, c, h, w) maps, no stacked copy and no
+            # grouped convolution (the same map as self.proj on the interleaved [mean_i, max_i] input).
+            w = self.proj.weight.view(self.channels, 2, 1, 1)
+            out = torch.addcmul(center, mean, w[:, 0]).addcmul_(peak, w[:, 1])
+            return out.add_(self.proj.bias.view(-1, 1, 1))
+        return center + self.proj(torch.cat([mean, peak], dim=1))  # [mean channels ; max channels]
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, mixing={self.mixing!r}"

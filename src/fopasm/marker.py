@@ -121,10 +121,11 @@ class FoPMarker(nn.Module):
         bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
         return w_x, w_phi, bias
 
-    def hidden(self, center: Tensor, aux: Tensor) -> Tensor:
+    def hidden(self, center: Tensor, aux: Tensor, activate: bool = True) -> Tensor:
         """``g_s = act(W_down([Z_s, X_s]))`` of every auxiliary view, pixels flattened: ``(b, a, hidden_dim, h*w)``.
 
         The residual is ``r_s = W_up g_s``; :class:`~fopasm.FoPASM` keeps it in this factored form.
+        ``activate=False`` returns the pre-activation ``W_down([Z_s, X_s])``.
         """
         check_views(center, aux, self.channels)
         w_x, w_phi, bias = self._folded_weights()
@@ -136,7 +137,7 @@ class FoPMarker(nn.Module):
         else:
             h = MarkerHidden.apply(x, x1, w_x, w_phi, bias, self.tau, self.mean_pool, self.lse_pool,
                                    w_phi.shape[1] == 2)
-        return self.act(h)
+        return self.act(h) if activate else h
 
     def forward(self, center: Tensor, aux: Tensor) -> Tensor:
         g = self.hidden(center, aux)

@@ -9,14 +9,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
+import torch.utils.checkpoint
 from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
-from ._ops import AffineUpdate, proj
+from ._ops import AffineUpdate, SquaredError, proj
 from .functional import avg_lowpass, check_kernel, check_views, subspace_loss
 
 __all__ = ["ManifoldSubspace", "SubspaceOutput", "SubspaceRegularization"]
@@ -114,6 +116,7 @@ class ManifoldSubspace(nn.Module):
 
     def forward_factored(
         self, center: Tensor, aux: Tensor, hidden: Tensor, up_weight: Tensor, up_bias: Tensor | None,
+        act: Callable[[Tensor], Tensor] | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """:meth:`forward` for residuals given factored, ``r_s = up_weight @ hidden_s + up_bias``.
 
@@ -126,31 +129,43 @@ class ManifoldSubspace(nn.Module):
             center: ``(b, c, h, w)``; aux: ``(b, a, c, h, w)``.
             hidden: ``(b, a, m, h*w)``, the marker's hidden features (:meth:`FoPMarker.hidden`).
             up_weight: ``(c, m)``; up_bias: ``(c,)`` or None.
+            act: if given, ``hidden`` is the pre-activation and ``act(hidden)`` the features; in training
+                it is recomputed in backward, so only the pre-activation is kept.
 
         Returns:
             ``(center_hat, aux_hat, sse)``: the updated views and ``||r* - r^S||_F^2`` summed over the
             batch, views and pixels (None when ``project=False``).
         """
         check_views(center, aux, self.channels)
-        x1, x, g = center.flatten(-2), aux.flatten(-2).flatten(0, 1), hidden.flatten(0, 1)
+        x1, x, h = center.flatten(-2), aux.flatten(-2).flatten(0, 1), hidden.flatten(0, 1)
         p = self.drop.p if self.training else 0.0
         if self.lowpass > 1:
             raise FoPASMError("forward_factored does not apply the residual low-pass; use forward()")
         if not self.project:
+            g = h if act is None else act(h)
             aux_hat = AffineUpdate.apply(x, g, up_weight, up_bias, self.gamma, p)
             return center, aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), None
         w_d, b_d = self.down.weight[:, :, 0, 0], self.down.bias
         w_u, b_u = self.up.weight[:, :, 0, 0], self.up.bias
         m = w_d @ up_weight  # (k, m): W_down^S composed with the marker's W_up
         z0 = _affine(w_d, up_bias, b_d)  # W_down^S up_bias + b_down^S, or None
-        z = proj(m, g)
-        z = z if z0 is None else z + z0[:, None].to(z.dtype)
+        e, f = up_weight - w_u @ m, _bias_error(up_bias, w_u, z0, b_u)  # r_s - r^S_s = e g_s + f
+
+        def low_rank(h: Tensor) -> tuple[Tensor, Tensor]:
+            g = h if act is None else act(h)
+            z = proj(m, g)
+            return (z if z0 is None else z + z0[:, None].to(z.dtype)), _factored_sse(g, e, f)
+
+        if act is not None and torch.is_grad_enabled() and h.requires_grad:
+            # The activation is recomputed in backward: the pre-activation alone is kept, not both.
+            z, sse_aux = torch.utils.checkpoint.checkpoint(low_rank, h, use_reentrant=False)
+        else:
+            z, sse_aux = low_rank(h)
         z1 = proj(w_d, x1)
         z1 = z1 if b_d is None else z1 + b_d[:, None].to(z1.dtype)
         aux_hat = AffineUpdate.apply(x, z, w_u, b_u, self.gamma, p)
         center_hat = AffineUpdate.apply(x1, z1, w_u, b_u, self.gamma, p)
-        sse = _center_sse(x1, z1, w_u, b_u) + _factored_sse(g, up_weight - w_u @ m,
-                                                             _bias_error(up_bias, w_u, z0, b_u))
+        sse = _center_sse(x1, z1, w_u, b_u) + sse_aux
         return (center_hat.unflatten(-1, center.shape[-2:]),
                 aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), sse)
 
@@ -221,6 +236,4 @@ def _center_sse(x1: Tensor, z1: Tensor, w_u: Tensor, b_u: Tensor | None) -> Tens
     """``||X_1 - (W_up^S z_1 + b_up^S)||^2`` of the center view (its r*_1 = X_1 is not low-rank)."""
     dt = _loss_dtype(x1)
     with torch.autocast(x1.device.type, enabled=False):
-        e = x1.to(dt) - proj(w_u.to(dt), z1.to(dt))
-        e = (e if b_u is None else e - b_u[:, None].to(dt)).flatten()
-        return torch.dot(e, e)
+        return SquaredError.apply(x1.to(dt), z1.to(dt), w_u.to(dt), None if b_u is None else b_u.to(dt))
