@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,7 +37,22 @@ def machine(threads: int) -> dict:
         info["load_average"] = os.getloadavg()
     except OSError:
         pass
+    info["other_heavy_processes"] = heavy_processes()
     return info
+
+
+def heavy_processes(min_cpu: float = 20.0) -> list[str]:
+    """What else was running: processes above ``min_cpu`` % CPU (``ps``), this one excluded."""
+    try:
+        out = subprocess.run(["ps", "-eo", "pid=,pcpu=,args="], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return []
+    rows = []
+    for line in out.splitlines():
+        pid, cpu, *args = line.split(None, 2)
+        if int(pid) != os.getpid() and float(cpu) >= min_cpu:
+            rows.append(f"{cpu}% {' '.join(args)[:120]}")
+    return rows
 
 
 def sync(device: torch.device) -> None:

@@ -44,44 +44,46 @@ def make_backbone(name: str) -> torch.nn.Module:
     return timm.create_model(name, pretrained=False, features_only=True, **kwargs).eval()
 
 
-def make(name: str, aux_path: str | None, views: int, size: tuple[int, int]):
+def make(name: str, aux_path: str | None, views: int, size: tuple[int, int], device: str = "cpu"):
     """The model and its input: aux_path None is the plain backbone on the center image."""
-    backbone = make_backbone(name)
+    backbone = make_backbone(name).to(device)
     if aux_path is None:
-        return backbone, torch.randn(1, 3, *size)
+        return backbone, torch.randn(1, 3, *size, device=device)
     if aux_path == "downsample-bare":  # what bounds the per-view cost: the downsampling layers alone
         return wrap(backbone, num_views=views, aux_path="downsample", at_stages=(), fusion="none").eval(), \
-            torch.randn(1, views, 3, *size)
+            torch.randn(1, views, 3, *size, device=device)
     model = wrap(backbone, num_views=views, aux_path=aux_path).eval()
     with torch.no_grad():  # a trained-looking wrap: the blocks' updates are really computed
         for block in model.adapters.blocks.values():
             block.gamma.fill_(0.1)
-    return model, torch.randn(1, views, 3, *size)
+    return model, torch.randn(1, views, 3, *size, device=device)
 
 
 def child(args) -> None:
     """In a fresh process: peak memory (bytes) of one forward of one configuration."""
     torch.set_num_threads(args.threads)
     aux_path = None if args.aux_path == "plain" else args.aux_path
-    model, x = make(args.backbone, aux_path, args.child_views, tuple(args.child_size))
+    model, x = make(args.backbone, aux_path, args.child_views, tuple(args.child_size), args.device)
 
     def run():
         with torch.no_grad():
             model(x)
     run()
-    print(json.dumps({"peak": peak_memory_of(run)}))
+    print(json.dumps({"peak": peak_memory_of(run, torch.device(args.device))}))
 
 
 def peak(args, aux_path: str, views: int, size) -> int:
     cmd = [sys.executable, __file__, "--child", "--aux-path", aux_path, "--child-views", str(views),
-           "--child-size", *map(str, size), "--backbone", args.backbone, "--threads", str(args.threads)]
+           "--child-size", *map(str, size), "--backbone", args.backbone, "--threads", str(args.threads),
+           "--device", args.device]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **MEMORY_ENV}).stdout
     return json.loads(out.strip().splitlines()[-1])["peak"]
 
 
 def measure(args, configs):
     """configs: {label: (aux_path, views, size)} -> {label: {"latency": s, "peak": bytes}}."""
-    built = {label: make(args.backbone, None if a == "plain" else a, v, s) for label, (a, v, s) in configs.items()}
+    built = {label: make(args.backbone, None if a == "plain" else a, v, s, args.device)
+             for label, (a, v, s) in configs.items()}
 
     def run(model, x):
         def f():
@@ -89,7 +91,8 @@ def measure(args, configs):
                 model(x)
         return f
 
-    times = time_alternating({k: run(*mx) for k, mx in built.items()}, repeats=args.repeats, warmup=1)
+    times = time_alternating({k: run(*mx) for k, mx in built.items()}, repeats=args.repeats, warmup=1,
+                             device=torch.device(args.device))
     del built
     return {k: {"latency": times[k]["median"], "peak": peak(args, *configs[k])} for k in configs}
 
@@ -126,7 +129,7 @@ def plot(views_res, size_res, plain, path: Path, args) -> None:
             ax.set_xticks(VIEWS, [str(v) for v in VIEWS])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"fopasm.wrap on timm {args.backbone} (random weights), CPU, {args.threads} thread(s)")
+    fig.suptitle(f"fopasm.wrap on timm {args.backbone} (random weights), {args.device}, {args.threads} thread(s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -138,6 +141,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--size", type=int, nargs=2, default=(256, 320), metavar=("H", "W"),
                         help="input size of the views sweep (default 256 320)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (the same tables on a GPU)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--aux-path", help=argparse.SUPPRESS)
     parser.add_argument("--child-views", type=int, help=argparse.SUPPRESS)
@@ -165,7 +169,7 @@ def main() -> None:
                  for h, w in SIZES]
     info = machine(args.threads)
     md = (f"# Scaling of fopasm.wrap with views and resolution\n\ntimm `{args.backbone}` (MiT, random weights), "
-          f"batch 1, forward in eval mode without gradients, CPU, {args.threads} thread(s); latencies are medians "
+          f"batch 1, forward in eval mode without gradients, {args.device}, {args.threads} thread(s); latencies are medians "
           f"of {args.repeats} alternating runs; peak memory is measured for each configuration in a fresh process "
           f"after a warm-up forward (see `benchmarks/_common.py`).\n\n"
           f"## Against the number of views S ({size[0]}x{size[1]})\n\nPlain backbone on one image: "
