@@ -103,6 +103,7 @@ class SODTask(engine.Task):
     monitor = "MAE"
     higher_is_better = False
     curve_metrics = ("MAE", "maxF")
+    eval_split = "test"  # DUTLF-V2 has no validation split
 
     def __init__(self, num_figures: int = 4) -> None:
         self.num_figures = num_figures

@@ -1,4 +1,4 @@
-"""Tests of the UrbanLF and DUTLF-V2 loaders (examples/lfx/data.py) on files written in the published layouts:
+"""Tests of the UrbanLF and DUTLF-V2 loaders (examples/lfx/data/) on files written in the published layouts:
 small hand-made fixtures (PIL / numpy / scipy) and sets written by the synthetic renderer."""
 
 from __future__ import annotations

@@ -87,13 +87,15 @@ class Task:
 
     Attributes:
         monitor: the metric that picks ``best.pt`` (e.g. ``"mIoU"``), and ``higher_is_better``.
-        curve_metrics: the validation metrics drawn in ``figures/curves.png``.
+        curve_metrics: the validation metrics drawn in ``figures/curves.png``; ``eval_split`` names the
+            evaluated split there.
         chance: ``{"chance_<metric>": value}``, the all-background level, once the first evaluation ran.
     """
 
     monitor: str = "loss"
     higher_is_better: bool = False
     curve_metrics: tuple[str, ...] = ()
+    eval_split: str = "validation"
     chance: dict[str, float] | None = None
 
     def loss(self, logits: Tensor, batch: dict[str, Any]) -> Tensor:
@@ -291,7 +293,7 @@ def fit(
             if "epoch" in record and any(k in record for k in task.curve_metrics):
                 figures = [p for p in figures if p.name != "curves.png"] + [save_curves_figure(
                     out / "figures" / "curves.png", read_metrics(out / "metrics.jsonl"), task.curve_metrics,
-                    task.chance)]
+                    task.chance, split=task.eval_split)]
             shown = {k: round(v, 4) for k, v in record.items() if isinstance(v, float)}
             tqdm.write(f"epoch {record['epoch']} step {state.step}: {shown}")
         runtime.barrier()

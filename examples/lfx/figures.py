@@ -19,6 +19,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display on training machines
 
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -221,7 +222,7 @@ def read_metrics(path: Path) -> list[dict]:
 
 def save_curves_figure(
     path: Path, records: Sequence[dict], metrics: Sequence[str], chance: dict[str, float] | None = None,
-    *, title: str | None = None,
+    *, split: str = "validation", title: str | None = None,
 ) -> Path:
     """Training curves: task loss and reg_loss per epoch; each validation metric per evaluation.
 
@@ -230,6 +231,7 @@ def save_curves_figure(
         records: ``metrics.jsonl`` records (see :func:`read_metrics`).
         metrics: the validation metrics to plot, one panel each (e.g. ``["mIoU"]`` or ``["MAE", "maxF"]``).
         chance: ``{"chance_<metric>": value}``: the all-background level, drawn as a dashed line.
+        split: the evaluated split's name, for the legend (``"validation"``, ``"test"``).
         title: the figure's title.
 
     Returns:
@@ -244,11 +246,13 @@ def save_curves_figure(
     axes[0].set_xlabel("epoch")
     axes[0].set_ylabel("training loss")
     axes[0].set_yscale("log")
+    for ax in axes:
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     axes[0].legend(fontsize=7)
     for ax, key in zip(axes[1:], metrics):
         pts = [(r["epoch"], r[key]) for r in records if r.get(key) is not None]
         if pts:
-            ax.plot(*zip(*pts), marker="o", color="C2", label=f"validation {key}")
+            ax.plot(*zip(*pts), marker="o", color="C2", label=f"{split} {key}")
         level = (chance or {}).get(f"chance_{key}")
         if level is not None:
             ax.axhline(level, color="gray", linestyle="--", label="all-background level")
