@@ -93,15 +93,15 @@ def _softmax_weights(x: Tensor, x1: Tensor | None, p: Tensor, tau: float) -> Ten
 
 
 def _pixel_blocks(n: int, rows: int) -> list[slice]:
-    """Pixel ranges whose ``rows x pixels`` float32 working set (about 1 MiB) stays in L2.
+    """Pixel ranges whose ``rows x pixels`` float32 working set (about 1 MiB) stays in L2 (maps over 4 MiB).
 
     The pooling is a chain of element-wise passes; run block by block, all but the first read hit the
     cache and the temporaries are small enough to be reused instead of page-faulted in. Under
     ``torch.compile`` one block: the compiler fuses the chain into a single kernel itself.
     """
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or rows * n <= 1 << 20:  # small maps: dispatches would cost more
         return [slice(0, n)]
-    step = max(256, (1 << 18) // max(rows, 1))
+    step = max(512, (1 << 18) // max(rows, 1))
     return [slice(i, min(i + step, n)) for i in range(0, n, step)]
 
 
