@@ -510,3 +510,27 @@ def test_view_fusion_is_the_projection_of_mean_and_max(mixing):
     pooled = torch.stack([aux.mean(1), aux.amax(1)], 2)  # (b, c, 2, h, w): interleaved per channel
     pooled = pooled.transpose(1, 2) if mixing == "full" else pooled
     torch.testing.assert_close(fuse(center, aux), center + fuse.proj(pooled.flatten(1, 2)))
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_large_maps_take_the_blocked_path_with_the_same_result(channels_last):
+    """Maps over 4 Mi floats run block by block over pixels: the same values and gradients."""
+    from fopasm._ops import _pixel_blocks
+
+    c, h, w = 16, 128, 160
+    assert len(_pixel_blocks(h * w, 4 * c)) > 1
+    block = randomize(FoPASM(c, drop=0.0, dtype=torch.float64), 3).train()
+    center, aux = randn(0, 1, c, h, w), randn(1, 1, 4, c, h, w)
+    if channels_last:
+        aux = aux.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    got, got_grads = block_grads(block, center, aux)
+    want, want_grads = reference_grads(block, center, aux)
+    assert_all_close(got, want)
+    assert_all_close(got_grads, want_grads)
+    assert_all_close(block.eval()(center, aux), naive_block(block, center, aux))
+    block.subspace.drop.p = 0.3
+    out, ref = block.train()(center, aux), block.eval()(center, aux)
+    kept = out.aux != aux
+    assert abs(1 - kept.double().mean().item() - 0.3) < 0.01
+    rate = 1 - round(0.3 * 65536) / 65536
+    torch.testing.assert_close((out.aux - aux)[kept], (ref.aux - aux)[kept] / rate)

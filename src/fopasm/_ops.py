@@ -77,6 +77,18 @@ def proj(w: Tensor, x: Tensor, out: Tensor | None = None, cl: bool = False) -> T
     return (y.transpose(-1, -2) if cl else y).reshape(*lead, w.shape[0], n)
 
 
+def proj_add_(out: Tensor, w: Tensor, x: Tensor) -> Tensor:
+    """``out += w @ x`` in place (``out`` fresh or a slice of a fresh tensor, in either layout)."""
+    o, (i, n) = w.shape[0], x.shape[-2:]
+    ob, xb = out.view(-1, o, n), x.reshape(-1, i, n)
+    wb = w.to(x.dtype).expand(xb.shape[0], -1, -1)
+    if channels_last(out):
+        ob.transpose(-1, -2).baddbmm_(xb.transpose(-1, -2), wb.transpose(-1, -2))
+    else:
+        ob.baddbmm_(wb, xb)
+    return out
+
+
 def _lse_(d: Tensor, tau: float) -> Tensor:
     """``tau * logsumexp_c(d / tau)`` over dim -2, consuming ``d`` (it is overwritten)."""
     m = d.amax(dim=-2, keepdim=True)
@@ -147,7 +159,9 @@ def _pool_grads(x: Tensor, x1: Tensor | None, lse: Tensor | None, tau: float, gr
         else:
             gd = ga.expand(*x.shape[:-1], b.stop - b.start)
         gx1 = -over_views(gd, torch.sum) if need_x1 and x1 is not None else None
-        gx = proj(w_t, grad_h[..., b], out=gd.to(dt)) if w_t is not None else gd.to(dt)
+        gd = gd.to(dt)
+        gx = proj_add_(gd, w_t, grad_h[..., b]) if w_t is not None and gd.stride(-2) != 0 else \
+            (proj(w_t, grad_h[..., b], out=gd) if w_t is not None else gd)
         return gx, gx1
 
     blocks = _pixel_blocks(n, x[..., :1].numel())
@@ -287,7 +301,17 @@ class AffineUpdate(torch.autograd.Function):
                 return proj(w1c, z1[..., b], out=x[..., b], cl=cl)  # x + w z in the GEMM itself
             return torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype))
 
-        out = _blockwise(x.shape[-1], x[..., :1].numel(), block, torch.empty_like(x))
+        blocks = _pixel_blocks(x.shape[-1], x[..., :1].numel())
+        if len(blocks) == 1:
+            out = block(blocks[0])
+        else:  # each block written straight into the result: one pass over it
+            out = torch.empty_like(x)
+            for b in blocks:
+                o, zb = out[..., b], z1[..., b]
+                if keep is None:
+                    proj_add_(o.copy_(x[..., b]), w1c, zb)
+                else:
+                    torch.addcmul(x[..., b], proj(w1c, zb, cl=cl), keep[..., b].to(x.dtype), out=o)
         ctx.save_for_backward(z1, w1, gamma, keep)
         ctx.rate, ctx.has_bias, ctx.k = rate, bias is not None, z.shape[1]
         return out
