@@ -486,7 +486,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="write the results files from the runs finished so far and start none")
     args, passthrough = parser.parse_known_args(argv)
     args.passthrough = [a for a in passthrough if a != "--"]
-    args.command = "python examples/ablate.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    # the study's command, also when --collect writes its files
+    args.command = "python examples/ablate.py " + " ".join(a for a in (sys.argv[1:] if argv is None else argv)
+                                                         if a != "--collect")
     args.data_cache = args.data_cache or args.out / "data"
     if args.jobs < 1:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
