@@ -10,7 +10,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import fopasm
-from fopasm import FoPASM, FoPASMError, FoPMarker, ManifoldSubspace, SubspaceRegularization
+from fopasm import FoPASM, FoPASMError, ManifoldSubspace, SubspaceRegularization
 from fopasm.functional import angular_marker, subspace_loss
 
 
@@ -299,7 +299,7 @@ def test_gradcheck_float64(options):
 def test_gradcheck_angular_marker():
     center, aux = randn(0, 2, 5, 3, 2).requires_grad_(), randn(1, 2, 3, 5, 3, 2).requires_grad_()
     for merge in ("add", "cat"):
-        assert torch.autograd.gradcheck(lambda c, a: angular_marker(c, a, merge=merge), (center, aux))
+        assert torch.autograd.gradcheck(lambda c, a, merge=merge: angular_marker(c, a, merge=merge), (center, aux))
 
 
 def test_gradients_reach_every_parameter():
