@@ -37,124 +37,24 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # `import lfx` and the training scripts when run as a script
 
-from lfx.stats import mean_ci, paired_ci  # noqa: E402  (torch-free: the parent process stays light)
+# torch-free modules: the parent process stays light
+from lfx.ablation_tables import markdown  # noqa: E402
+from lfx.ablations import METRICS, ROW_SETS, Row, rows_of  # noqa: E402
 
 SCRIPTS = {"sod": "train_lfx_dutlf", "seg": "train_lfx_urbanlf"}
-METRICS = {"sod": ("MAE", "Sm", "maxF", "maxE", "meanF", "meanE", "adpF", "adpE"), "seg": ("mIoU", "mAcc", "Acc")}
-LOWER_IS_BETTER = {"MAE"}
 SPLITS = ("test", "holdout")
 HOLDOUT_FRACTION = 0.2
 # --scene strong (synthetic SOD only): the depth contrast of examples/wrap_camouflage.py, objects 3-4.5 px/view in
 # front of a background at +0.5-1 px/view, which small CPU budgets learn; "default" is the renderer's default.
 SCENES = {"default": {}, "strong": {"background_disparity": (0.5, 1.0), "background_sign": 1.0,
                                     "disparity_gap": (3.0, 4.5)}}
-
-
-@dataclass(frozen=True)
-class Row:
-    """One configuration: ``model`` ("lfx" or "cmnext"), FoP-ASM / ``build_lfx`` ``options``, extra
-    script ``flags``, the ``baseline`` row its paired difference is taken against, and what it is."""
-
-    model: str = "lfx"
-    options: dict[str, Any] = field(default_factory=dict)
-    flags: tuple[str, ...] = ()
-    baseline: str = "cmnext"
-    doc: str = ""
-
-
-def _core(task: str, representation: str | None) -> dict[str, Row]:
-    return {
-        "cmnext": Row("cmnext", doc="CMNeXt: FoP-ASM off (paper Tab. core, Exp.3)"),
-        "marker": Row(options={"manifold": False},
-                      doc="FoP marker only: the marked residuals added to the views, no subspace, no L_reg"),
-        "manifold": Row(options={"marker": False, "regularization": False},
-                        doc="manifold subspace only, no marker, no L_reg (Exp.2)"),
-        "manifold_reg": Row(options={"marker": False}, doc="manifold subspace + L_reg, no marker (Exp.1)"),
-        "lfx": Row(doc="full LFX: marker + manifold + L_reg"),
-        "cmnext_released": Row("cmnext", flags=("--released-cmnext",),
-                               doc="CMNeXt as DELIVER released it: restore-step reshape, camera LN eps 1e-5"),
-        "lfx_released": Row(flags=("--released-cmnext",), baseline="cmnext_released",
-                            doc="full LFX on the released CMNeXt"),
-        "cmnext_no_frm": Row("cmnext", options={"frm": False}, doc="CMNeXt without FRM (Exp.4)"),
-        "cmnext_no_fusion": Row("cmnext", options={"frm": False, "ffm": False},
-                                doc="CMNeXt without FRM and FFM (Exp.5)"),
-    }
-
-
-def _marker(task: str, representation: str | None) -> dict[str, Row]:
-    return {
-        "cmnext": Row("cmnext", doc="CMNeXt: FoP-ASM off"),
-        "lfx": Row(doc="LFX: difference map, mean + log-sum-exp pooling, add"),
-        "cat": Row(options={"merge": "cat"}, doc="concat instead of add (marker Exp.1)"),
-        "lse_only": Row(options={"mean_pool": False}, doc="log-sum-exp pooling only (Exp.2: Ch.P x)"),
-        "mean_only": Row(options={"lse_pool": False}, doc="mean pooling only (Exp.3: So.P x)"),
-        "lowpass": Row(options={"marker_lowpass": 3}, doc="3x3 low-pass on the difference map"),
-        "manifold_reg": Row(options={"marker": False}, doc="no marker at all (Exp.5)"),
-    }
-
-
-def _stages(task: str, representation: str | None) -> dict[str, Row]:
-    rows = {"cmnext": Row("cmnext", doc="no stage (Exp.4)")}
-    for name, stages, doc in (("s1", (1, 0, 0, 0), "stage 1 (Exp.3)"), ("s12", (1, 1, 0, 0), "stages 1-2 (Exp.2)"),
-                              ("s123", (1, 1, 1, 0), "stages 1-3 (Exp.1)")):
-        rows[name] = Row(options={"fopasm_stages": [bool(s) for s in stages]}, doc=f"FoP-ASM at {doc}")
-    rows["lfx"] = Row(doc="all four stages")
-    return rows
-
-
-def _views(task: str, representation: str | None) -> dict[str, Row]:
-    if task == "seg":
-        sets, what = ("2x2", "cross5", "3x3", "lf8"), "view set"
-    elif representation == "fs":
-        sets, what = ("3", "5", "9", "13"), "inputs (all-in-focus + slices)"
-    else:
-        sets, what = ("5", "9", "33"), "views (center + cross/3x3/lf33 from the mosaic)"
-    rows: dict[str, Row] = {}
-    for v in sets:
-        rows[f"cmnext_{v}"] = Row("cmnext", flags=("--views", v), baseline=f"cmnext_{v}", doc=f"CMNeXt, {what} {v}")
-        rows[f"lfx_{v}"] = Row(flags=("--views", v), baseline=f"cmnext_{v}", doc=f"LFX, {what} {v}")
-    return rows
-
-
-def _representation(task: str, representation: str | None) -> dict[str, Row]:
-    if task != "sod":
-        raise SystemExit("--set representation compares SAI with FS, which exist for --task sod only")
-    rows: dict[str, Row] = {}
-    for rep in ("sai", "fs"):
-        rows[f"cmnext_{rep}"] = Row("cmnext", flags=("--representation", rep), baseline=f"cmnext_{rep}",
-                                    doc=f"CMNeXt on {rep.upper()}")
-        rows[f"lfx_{rep}"] = Row(flags=("--representation", rep), baseline=f"cmnext_{rep}", doc=f"LFX on {rep.upper()}")
-    return rows
-
-
-def _gamma(task: str, representation: str | None) -> dict[str, Row]:
-    return {
-        "cmnext": Row("cmnext", doc="CMNeXt: FoP-ASM off"),
-        "lfx": Row(doc="LFX, gamma from 0 (identity at init)"),
-        "gamma_init_0.1": Row(options={"gamma_init": 0.1}, doc="gamma starts at 0.1"),
-        "gamma_init_0.5": Row(options={"gamma_init": 0.5}, doc="gamma starts at 0.5"),
-        "gamma_lr_x10": Row(flags=("--gamma-lr-mult", "10"), doc="gamma from 0 with 10x the learning rate"),
-        "no_dropout": Row(options={"drop": 0.0}, doc="gamma from 0, no dropout on r^S"),
-        "gamma_init_0.5_hold50": Row(options={"gamma_init": 0.5}, flags=("--gamma-warmup", "50"),
-                                     doc="gamma held at 0.5 for the first 50 steps, then learned"),
-    }
-
-
-ROW_SETS = {"core": _core, "gamma": _gamma, "marker": _marker, "stages": _stages, "views": _views, "representation": _representation}
-
-
-def rows_of(name: str, task: str, representation: str | None) -> dict[str, Row]:
-    """The rows of set ``name`` for a task (and SOD representation)."""
-    return ROW_SETS[name](task, representation)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -373,82 +273,6 @@ def collect(args: argparse.Namespace, rows: dict[str, Row], results: dict[tuple[
             "split": ("holdout" if args.split == "holdout" else "test" if args.task == "sod" else "val"),
             "rows": table, "chance": chance, "command": args.command, "passthrough": args.passthrough,
             "scene": args.scene if args.data_root is None else None}
-
-
-def markdown(data: dict[str, Any]) -> str:
-    """Mean ± 95% CI half-width per row and metric, and the paired difference to each row's baseline."""
-    rows = data["rows"]
-    keys = list(next(iter(rows.values()))["metrics"]) if rows else []
-
-    def cells(values: Sequence[float]) -> str:
-        return mean_ci(values).format(3)
-
-    lines = [f"# Ablation `{data['set']}`: task {data['task']}"
-             + (f", {data['representation']}" if data["representation"] else "") + f", split {data['split']}", "",
-             f"`{data['command']}`", "",
-             "Mean ± half-width of the 95% Student-t confidence interval over seeds. "
-             + ("Lower is better for " + ", ".join(k for k in keys if k in LOWER_IS_BETTER) + "; higher for the rest."
-                if any(k in LOWER_IS_BETTER for k in keys) else "Higher is better."), ""]
-    if data.get("chance"):
-        lines += ["All-background / majority-class level: "
-                  + ", ".join(f"{k.removeprefix('chance_')} {v:.3f}" for k, v in data["chance"].items()), ""]
-    lines += ["| row | seeds | " + " | ".join(keys) + " | mean gamma per stage | s per run |",
-              "|---|---|" + "---|" * (len(keys) + 2)]
-    for name, row in rows.items():
-        gammas = [g for g in row["gammas"] if g and any(x is not None for x in g)]
-        gam = " / ".join("-" if gammas[0][i] is None else f"{sum(g[i] for g in gammas) / len(gammas):.3f}"
-                         for i in range(4)) if gammas else "-"
-        secs = [s for s in row["seconds"] if s is not None]
-        per_run = f"{sum(secs) / len(secs):.0f}" if secs else "-"
-        lines.append(f"| {name} | {len(row['seeds'])} | " + " | ".join(cells(row["metrics"][k]) for k in keys)
-                     + f" | {gam} | {per_run} |")
-    lines += ["", "Paired difference to the baseline row (row − baseline, over the seeds both have; 95% CI). "
-              "An interval that excludes 0 is a difference these seeds resolve.", "",
-              "| row | baseline | seeds | " + " | ".join(f"Δ {k}" for k in keys) + " |",
-              "|---|---|---|" + "---|" * len(keys)]
-    for name, row in rows.items():
-        base = rows.get(row["baseline"])
-        if base is None or row["baseline"] == name:
-            continue
-        seeds = [s for s in row["seeds"] if s in base["seeds"]]
-        if not seeds:
-            continue
-
-        def pick(r: dict[str, Any], k: str) -> list[float]:
-            return [r["metrics"][k][r["seeds"].index(s)] for s in seeds]
-
-        lines.append(f"| {name} | {row['baseline']} | {len(seeds)} | "
-                     + " | ".join(paired_ci(pick(row, k), pick(base, k)).format(3, signed=True) for k in keys) + " |")
-    lines += _gamma_dynamics(rows)
-    lines += ["", "Rows:", ""] + [f"- `{name}`: {row['doc']}" + (f" (options {row['options']})" if row["options"] else "")
-                                  + (f" (flags {' '.join(row['flags'])})" if row["flags"] else "")
-                                  for name, row in rows.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _gamma_dynamics(rows: dict[str, Any]) -> list[str]:
-    """Per FoP-ASM row: gamma (mean over stages and seeds) and the FoP-ASM blocks' share of the gradient norm
-    (sum over stages of the block norm / the whole model's norm) at the first, middle and last epoch."""
-    out = []
-    for name, row in rows.items():
-        trajs = [t for t in row.get("trajectory") or [] if t and t[0].get("fopasm_grad_norm")]
-        if not trajs:
-            continue
-        n = min(len(t) for t in trajs)
-        picks = sorted({0, n // 2, n - 1})
-        cells = []
-        for i in picks:
-            recs = [t[i] for t in trajs]
-            gamma = [sum(g for g in r["gammas"] if g is not None) / sum(g is not None for g in r["gammas"]) for r in recs]
-            share = [sum(g for g in r["fopasm_grad_norm"] if g is not None) / max(r["grad_norm"], 1e-30) for r in recs]
-            cells.append(f"epoch {recs[0]['epoch']}: gamma {sum(gamma) / len(gamma):+.3f}, "
-                         f"block grad share {sum(share) / len(share):.4f}")
-        out.append(f"| {name} | " + " | ".join(cells) + " |")
-    if not out:
-        return []
-    return ["", "Gamma's dynamics (mean over stages and seeds; block grad share = sum over stages of the FoP-ASM "
-            "block's gradient norm without gamma / the whole model's gradient norm, mean over the epoch's steps):",
-            "", "| row | first epoch | middle | last |", "|---|---|---|---|", *out]
 
 
 def write_results(args: argparse.Namespace, rows: dict[str, Row], results: dict[tuple[str, int], dict]) -> Path:
