@@ -33,7 +33,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
-from lfx.figures import save_model_markers, save_prediction_figure, view_difference
 from lfx.metrics import SODMetrics, prepare_sod_prediction
 from lfx.synthetic import write_dutlf
 
@@ -104,6 +103,7 @@ class SODTask(engine.Task):
     higher_is_better = False
     curve_metrics = ("MAE", "maxF")
     eval_split = "test"  # DUTLF-V2 has no validation split
+    target_key, figure_task = "mask", "sod"
 
     def __init__(self, num_figures: int = 4) -> None:
         self.num_figures = num_figures
@@ -135,21 +135,8 @@ class SODTask(engine.Task):
             self.chance = {"chance_MAE": base["MAE"], "chance_Sm": base["Sm"], "chance_maxF": base["maxF"]}
         return result
 
-    @torch.no_grad()
-    def save_figures(self, model: nn.Module, dataset: Dataset, out_dir: Path, tag: str) -> list[Path]:
-        model.eval()
-        device = next(model.parameters()).device
-        samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
-        preds = [model(s["views"][None].to(device)).logits[0, 0].sigmoid().cpu().numpy() for s in samples]
-        aux, view_name = engine.figure_view(dataset)
-        paths = [save_prediction_figure(
-            out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples], [s["mask"].numpy() for s in samples],
-            preds, task="sod", diffs=[view_difference(s["views"][0], s["views"][aux]) for s in samples],
-            diff_title=f"|{view_name} - center|", names=[s["name"] for s in samples],
-            title=f"test predictions, {engine.tag_title(tag)}")]
-        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png",
-                                     samples[0]["mask"].numpy(), view=aux - 1, view_name=view_name)
-        return paths + ([markers] if markers else [])
+    def figure_prediction(self, logits: Tensor) -> np.ndarray:
+        return logits[0].sigmoid().cpu().numpy()
 
 
 def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[Dataset, Dataset, int]:

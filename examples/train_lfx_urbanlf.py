@@ -20,8 +20,8 @@ import json
 import random
 import sys
 import time
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,7 +35,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import IGNORE_INDEX, URBANLF_CLASSES, RandomScaleCropFlip, UrbanLF
-from lfx.figures import save_model_markers, save_prediction_figure, view_difference
 from lfx.metrics import SegMetrics
 from lfx.synthetic import write_urbanlf
 
@@ -135,22 +134,11 @@ class SegTask(engine.Task):
             self.chance = _majority_baseline(counts, labels, self.num_classes, runtime)
         return result
 
-    @torch.no_grad()
-    def save_figures(self, model: nn.Module, dataset: Dataset, out_dir: Path, tag: str) -> list[Path]:
-        model.eval()
-        device = next(model.parameters()).device
-        samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
-        preds = [model(s["views"][None].to(device)).logits[0].argmax(0).cpu().numpy() for s in samples]
-        aux, view_name = engine.figure_view(dataset)
-        paths = [save_prediction_figure(
-            out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples], [s["label"].numpy() for s in samples],
-            preds, task="seg", num_classes=self.num_classes, class_names=self.class_names,
-            diffs=[view_difference(s["views"][0], s["views"][aux]) for s in samples],
-            diff_title=f"|{view_name} - center|", names=[s["name"] for s in samples],
-            title=f"validation predictions, {engine.tag_title(tag)}")]
-        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png",
-                                     samples[0]["label"].numpy(), view=aux - 1, view_name=view_name)
-        return paths + ([markers] if markers else [])
+    def figure_prediction(self, logits: Tensor) -> np.ndarray:
+        return logits.argmax(0).cpu().numpy()
+
+    def figure_options(self) -> dict[str, Any]:
+        return {"num_classes": self.num_classes, "class_names": self.class_names}
 
 
 def _majority_baseline(counts: Tensor, labels: list[Tensor], k: int, runtime: engine.Runtime) -> dict[str, float]:

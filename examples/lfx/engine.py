@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
@@ -32,7 +33,13 @@ from tqdm.auto import tqdm
 
 from .checkpoint import _jsonable, _rng_state, _set_rng_state, atomic_save, load_checkpoint
 from .cli import add_common_args, check_args
-from .figures import read_metrics, save_curves_figure
+from .figures import (
+    read_metrics,
+    save_curves_figure,
+    save_model_markers,
+    save_prediction_figure,
+    view_difference,
+)
 from .optim import _PolyFactor, build_optimizer, warmup_poly
 from .outputs import _scalars, figure_view, format_metrics, report, tag_title, write_summary
 from .runtime import ResumableSampler, Runtime, ShardSampler, setup_runtime
@@ -106,9 +113,36 @@ class Task:
         """Metrics over this process's shard, reduced over all processes (every rank gets them)."""
         raise NotImplementedError
 
+    #: for the default :meth:`save_figures`: the samples' ground-truth key, ``"seg"`` or ``"sod"``, and how many
+    target_key: str = "label"
+    figure_task: str = "seg"
+    num_figures: int = 4
+
+    def figure_prediction(self, logits: Tensor) -> np.ndarray:
+        """One sample's logits ``(k, H, W)`` as the map the prediction figure draws ``(H, W)``."""
+        raise NotImplementedError
+
+    def figure_options(self) -> dict[str, Any]:
+        """Extra :func:`lfx.figures.save_prediction_figure` options (e.g. the class names)."""
+        return {}
+
+    @torch.no_grad()
     def save_figures(self, model: nn.Module, dataset: Dataset, out_dir: Path, tag: str) -> list[Path]:
-        """Write PNG figures (rank 0 only); return their paths."""
-        return []
+        """Write the prediction and marker figures of the first ``num_figures`` samples (rank 0 only)."""
+        model.eval()
+        device = next(model.parameters()).device
+        samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
+        preds = [self.figure_prediction(model(s["views"][None].to(device)).logits[0]) for s in samples]
+        targets = [s[self.target_key].numpy() for s in samples]
+        aux, view_name = figure_view(dataset)
+        paths = [save_prediction_figure(
+            out_dir / f"predictions_{tag}.png", [s["views"][0] for s in samples], targets, preds,
+            task=self.figure_task, diffs=[view_difference(s["views"][0], s["views"][aux]) for s in samples],
+            diff_title=f"|{view_name} - center|", names=[s["name"] for s in samples],
+            title=f"{self.eval_split} predictions, {tag_title(tag)}", **self.figure_options())]
+        markers = save_model_markers(model, samples[0]["views"].to(device), out_dir / f"markers_{tag}.png",
+                                     targets[0], view=aux - 1, view_name=view_name)
+        return paths + ([markers] if markers else [])
 
 
 @dataclass
@@ -314,27 +348,32 @@ class GradientLog:
         blocks = getattr(model, "fopasm", None)
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.blocks = {int(k): b for k, b in blocks.items()} if isinstance(blocks, nn.ModuleDict) else {}
-        self.sums = {"grad_norm": 0.0, **{f"{k}.{i}": 0.0 for i in self.blocks for k in ("block", "gamma")}}
+        # sums kept on the device in float64 and read once per epoch: no host sync per step
+        device = self.params[0].device if self.params else torch.device("cpu")
+        self.keys = ["grad_norm", *(f"{k}.{i}" for i in self.blocks for k in ("block", "gamma"))]
+        self.sums = torch.zeros(len(self.keys), dtype=torch.float64, device=device)
         self.n = 0
 
     @staticmethod
-    def _norm(params: Sequence[nn.Parameter]) -> float:
-        norms = [p.grad.detach().float().norm() for p in params if p.grad is not None]
-        return float(torch.linalg.vector_norm(torch.stack(norms))) if norms else 0.0
+    def _norm(params: Sequence[nn.Parameter]) -> Tensor:
+        norms = [p.grad.detach().double().norm() for p in params if p.grad is not None]
+        return torch.linalg.vector_norm(torch.stack(norms)) if norms else torch.zeros((), dtype=torch.float64)
 
     def add(self, scale: float) -> None:
         """Record this step's gradients (call after ``backward``; ``scale`` is the AMP loss scale)."""
         self.n += 1
-        self.sums["grad_norm"] += self._norm(self.params) / scale
-        for i, block in self.blocks.items():
+        values = [self._norm(self.params)]
+        for block in self.blocks.values():
             gamma = block.gamma
-            self.sums[f"block.{i}"] += self._norm([p for p in block.parameters() if p is not gamma]) / scale
-            self.sums[f"gamma.{i}"] += (abs(float(gamma.grad)) if gamma.grad is not None else 0.0) / scale
+            values.append(self._norm([p for p in block.parameters() if p is not gamma]))
+            values.append(gamma.grad.detach().double().abs() if gamma.grad is not None
+                          else torch.zeros((), dtype=torch.float64))
+        self.sums += torch.stack([v.to(self.sums.device) for v in values]) / scale
 
     def summary(self) -> dict[str, Any]:
         if self.n == 0:
             return {}
-        mean = {k: v / self.n for k, v in self.sums.items()}
+        mean = dict(zip(self.keys, (self.sums / self.n).tolist()))
         if not self.blocks:
             return {"grad_norm": mean["grad_norm"]}
         return {"grad_norm": mean["grad_norm"],
