@@ -145,7 +145,7 @@ def test_float32_matches_reference_with_dropout(b, a, c, hw, seed, drop):
     same float32 values, so the error measured is fopasm's own (without dropout the previous release
     was up to 1.7e-5 off by the same measure).
     """
-    from fopasm._ops import dropout_keep_mask
+    from fopasm._update import dropout_keep_mask
 
     block = randomize(FoPASM(c, drop=drop), seed).train()
     center, aux = randn(seed, b, c, hw, hw + 1, dtype=torch.float32), randn(seed + 1, b, a, c, hw, hw + 1,

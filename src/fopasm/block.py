@@ -13,6 +13,7 @@ import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
 
+from ._update import InputFromOutput
 from .functional import check_views
 from .marker import FoPMarker, check_marker_options
 from .subspace import ManifoldSubspace, SubspaceRegularization
@@ -129,9 +130,13 @@ class FoPASM(nn.Module):
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
+            # In eager training the marker keeps no copy of aux: its backward rebuilds it from new_aux,
+            # which whatever follows the block keeps (not inside checkpointing, which recomputes anyway).
             mk = self.marker
+            link = InputFromOutput() if not (self.checkpoint or mk.lowpass > 1) and InputFromOutput.wanted(aux) else None
             new_center, new_aux, sse = self.subspace.forward_factored(
-                center, aux, mk.hidden(center, aux, activate=False), mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act)
+                center, aux, mk.hidden(center, aux, activate=False, link=link), mk.up.weight[:, :, 0, 0], mk.up.bias,
+                mk.act, link=link)
             if self.reg is None or sse is None:
                 return FoPASMOutput(new_center, new_aux, self._zero_loss(center))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))

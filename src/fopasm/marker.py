@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from ._errors import FoPASMError
 from ._ops import MarkerHidden, proj
+from ._update import InputFromOutput
 from .functional import angular_marker, check_kernel, check_views
 
 __all__ = ["FoPMarker", "check_marker_options"]
@@ -121,11 +122,12 @@ class FoPMarker(nn.Module):
         bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
         return w_x, w_phi, bias
 
-    def hidden(self, center: Tensor, aux: Tensor, activate: bool = True) -> Tensor:
+    def hidden(self, center: Tensor, aux: Tensor, activate: bool = True, link: InputFromOutput | None = None) -> Tensor:
         """``g_s = act(W_down([Z_s, X_s]))`` of every auxiliary view, pixels flattened: ``(b, a, hidden_dim, h*w)``.
 
         The residual is ``r_s = W_up g_s``; :class:`~fopasm.FoPASM` keeps it in this factored form.
-        ``activate=False`` returns the pre-activation ``W_down([Z_s, X_s])``.
+        ``activate=False`` returns the pre-activation ``W_down([Z_s, X_s])``. ``link``: see
+        :meth:`ManifoldSubspace.forward_factored <fopasm.ManifoldSubspace.forward_factored>`.
         """
         check_views(center, aux, self.channels)
         w_x, w_phi, bias = self._folded_weights()
@@ -136,7 +138,7 @@ class FoPMarker(nn.Module):
             h = h if bias is None else h + bias[:, None]
         else:
             h = MarkerHidden.apply(x, x1, w_x, w_phi, bias, self.tau, self.mean_pool, self.lse_pool,
-                                   w_phi.shape[1] == 2)
+                                   w_phi.shape[1] == 2, link)
         return self.act(h) if activate else h
 
     def forward(self, center: Tensor, aux: Tensor) -> Tensor:

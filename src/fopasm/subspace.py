@@ -18,7 +18,8 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
-from ._ops import AffineUpdate, SquaredError, proj
+from ._ops import proj
+from ._update import AffineUpdate, InputFromOutput, SquaredError
 from .functional import avg_lowpass, check_kernel, check_views, subspace_loss
 
 __all__ = ["ManifoldSubspace", "SubspaceOutput", "SubspaceRegularization"]
@@ -116,7 +117,7 @@ class ManifoldSubspace(nn.Module):
 
     def forward_factored(
         self, center: Tensor, aux: Tensor, hidden: Tensor, up_weight: Tensor, up_bias: Tensor | None,
-        act: Callable[[Tensor], Tensor] | None = None,
+        act: Callable[[Tensor], Tensor] | None = None, link: InputFromOutput | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """:meth:`forward` for residuals given factored, ``r_s = up_weight @ hidden_s + up_bias``.
 
@@ -131,6 +132,8 @@ class ManifoldSubspace(nn.Module):
             up_weight: ``(c, m)``; up_bias: ``(c,)`` or None.
             act: if given, ``hidden`` is the pre-activation and ``act(hidden)`` the features; in training
                 it is recomputed in backward, so only the pre-activation is kept.
+            link: the :class:`~fopasm._update.InputFromOutput` the marker's ``hidden`` was given: the
+                update of ``aux`` fills it, so the marker's backward rebuilds ``aux`` from ``aux_hat``.
 
         Returns:
             ``(center_hat, aux_hat, sse)``: the updated views and ``||r* - r^S||_F^2`` summed over the
@@ -143,7 +146,7 @@ class ManifoldSubspace(nn.Module):
             raise FoPASMError("forward_factored does not apply the residual low-pass; use forward()")
         if not self.project:
             g = h if act is None else act(h)
-            aux_hat = AffineUpdate.apply(x, g, up_weight, up_bias, self.gamma, p)
+            aux_hat = AffineUpdate.apply(x, g, up_weight, up_bias, self.gamma, p, link)
             return center, aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), None
         w_d, b_d = self.down.weight[:, :, 0, 0], self.down.bias
         w_u, b_u = self.up.weight[:, :, 0, 0], self.up.bias
@@ -163,9 +166,10 @@ class ManifoldSubspace(nn.Module):
             z, sse_aux = low_rank(h)
         z1 = proj(w_d, x1)
         z1 = z1 if b_d is None else z1 + b_d[:, None].to(z1.dtype)
-        aux_hat = AffineUpdate.apply(x, z, w_u, b_u, self.gamma, p)
+        aux_hat = AffineUpdate.apply(x, z, w_u, b_u, self.gamma, p, link)
         center_hat = AffineUpdate.apply(x1, z1, w_u, b_u, self.gamma, p)
         sse = _center_sse(x1, z1, w_u, b_u) + sse_aux
+        sse = sse if link is None else link.after(sse, aux_hat)  # backward via aux_hat, which fills the link
         return (center_hat.unflatten(-1, center.shape[-2:]),
                 aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), sse)
 

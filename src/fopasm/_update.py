@@ -1,0 +1,234 @@
+"""The residual update of the FoP-ASM block and its loss terms, with what they keep for backward (LFX, Sec. III-D (2)-(3)).
+
+- :class:`AffineUpdate`: ``X^ = X + gamma * Dropout(W z + b)`` for a low-rank ``z``. Saves ``z`` and the
+  dropout mask (bool), never ``W z + b``; the gradients of ``W``, ``b`` and ``gamma`` all come from one
+  GEMM ``(mask * dL/dX^) @ [z; 1]^T``.
+- :class:`InputFromOutput`: lets the marker's backward rebuild the auxiliary input ``X`` from ``X^``,
+  the tensor the next layer keeps anyway, instead of keeping ``X`` as a second aux-sized copy.
+- :class:`SquaredError`: ``||x - (W z + b)||^2`` without saving the residual.
+
+Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1, any strides.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ._ops import _pixel_blocks, channels_last, proj, proj_add_, tracing
+
+__all__ = ["AffineUpdate", "InputFromOutput", "SquaredError", "dropout_keep_mask"]
+
+
+def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: bool = False) -> tuple[Tensor, float]:
+    """A Bernoulli keep mask (bool) with drop probability ``p`` quantized to 1/65536, and its keep rate.
+
+    Sixteen random bits per element, four from each 64-bit draw: a quarter of the draws of
+    ``bernoulli_``, which dominates dropout's cost on CPU. The returned keep rate is the exact one of
+    the quantized threshold, so scaling by its inverse keeps ``E[out]`` unbiased. ``cl=True`` lays the
+    mask out channels-last (the last two dims swapped in memory), like the tensor it masks.
+    """
+    n = 1
+    for s in shape:
+        n *= s
+    drop = round(p * 65536)
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
+    keep = bits.view(torch.int16)[:n] >= drop - 32768
+    if cl:
+        return keep.view(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2), 1.0 - drop / 65536
+    return keep.view(shape), 1.0 - drop / 65536
+
+
+def _blockwise(n: int, rows: int, fn, out: Tensor | None) -> Tensor | None:
+    """Run ``fn(pixel_slice)`` over L2-sized pixel blocks, writing each result into ``out`` while hot.
+
+    With one block (small maps, or under ``torch.compile``) the result of ``fn`` is returned as is.
+    """
+    blocks = _pixel_blocks(n, rows)
+    if len(blocks) == 1:
+        return fn(blocks[0])
+    for b in blocks:
+        out[..., b] = fn(b)
+    return out
+
+
+class AffineUpdate(torch.autograd.Function):
+    """``x + gamma * Dropout_p(w @ z + bias)`` with ``z`` low-rank: ``(B, c, n)``, ``(B, k, n)`` -> ``(B, c, n)``.
+
+    ``w``: ``(c, k)``; ``bias``: ``(c,)`` or None; ``gamma``: 0-dim; ``p``: the dropout rate (0 = off);
+    ``link``: an :class:`InputFromOutput` the marker's backward rebuilds ``x`` from, or None.
+    The residual ``w @ z + bias`` is never saved: backward recomputes nothing aux-sized but
+    ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma. Both
+    directions run block by block over pixels, so the residual and ``mask * dL/dout`` live in cache.
+    """
+
+    @staticmethod
+    def forward(ctx, x, z, w, bias, gamma, p: float, link: InputFromOutput | None = None):
+        ones = [z.new_ones(z.shape[0], 1, z.shape[2])] if bias is not None else []
+        z1 = torch.cat([z] + ones, dim=1)  # [z; 1]: the bias rides in the GEMM
+        w1 = torch.cat([w, bias[:, None]], dim=1) if bias is not None else w
+        cl = channels_last(x)  # the result keeps the layout of x (a fresh block is exactly the identity)
+        keep, rate = dropout_keep_mask(x.shape, p, x.device, cl) if p > 0 else (None, 1.0)
+        w1c = (w1 * (gamma / rate)).to(z1.dtype)
+
+        def block(b: slice) -> Tensor:
+            if keep is None:
+                return proj(w1c, z1[..., b], out=x[..., b], cl=cl)  # x + w z in the GEMM itself
+            return torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype))
+
+        blocks = _pixel_blocks(x.shape[-1], x[..., :1].numel())
+        if len(blocks) == 1:
+            out = block(blocks[0])
+        else:  # each block written straight into the result: one pass over it
+            out = torch.empty_like(x)
+            for b in blocks:
+                o, zb = out[..., b], z1[..., b]
+                if keep is None:
+                    proj_add_(o.copy_(x[..., b]), w1c, zb)
+                else:
+                    torch.addcmul(x[..., b], proj(w1c, zb, cl=cl), keep[..., b].to(x.dtype), out=o)
+        ctx.save_for_backward(z1, w1, gamma, keep, out if link is not None else None)
+        ctx.rate, ctx.has_bias, ctx.k, ctx.cl, ctx.link = rate, bias is not None, z.shape[1], cl, link
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        z1, w1, gamma, keep, out = ctx.saved_tensors
+        coef = gamma / ctx.rate
+        if ctx.link is not None:  # the saved parts (autograd checked them), for the marker's backward
+            ctx.link.offer(out, z1, (w1 * coef).to(z1.dtype), keep, ctx.cl)
+        w_t = (w1[:, : ctx.k] * coef).t()
+        need_z = ctx.needs_input_grad[1]
+        qs = []
+
+        def block(b: slice) -> Tensor | None:
+            gm = grad[..., b] if keep is None else grad[..., b] * keep[..., b].to(grad.dtype)
+            qs.append(torch.matmul(gm, z1[..., b].transpose(-1, -2).to(gm.dtype)).sum(0))  # (c, k [+1])
+            return proj(w_t, gm) if need_z else None
+
+        n = grad.shape[-1]
+        out = grad.new_empty(z1.shape[0], ctx.k, n) if need_z else None
+        grad_z = _blockwise(n, grad[..., :1].numel(), block, out)
+        q = qs[0] if len(qs) == 1 else torch.stack(qs).sum(0)
+        grad_w1 = q * coef
+        # <w, q>: a sum with much cancellation, so in float64 (the operands are small matrices)
+        grad_gamma = (q.double() * w1.double()).sum().to(gamma.dtype) / ctx.rate if ctx.needs_input_grad[4] else None
+        grad_bias = grad_w1[:, ctx.k] if ctx.has_bias else None
+        return grad, grad_z, grad_w1[:, : ctx.k], grad_bias, grad_gamma, None, None
+
+
+class InputFromOutput:
+    """The auxiliary input ``X`` of a block, rebuilt in backward from the block's output instead of kept.
+
+    In training the marker needs ``X`` in backward (``W_down``'s weight gradient, the recomputed
+    softmax weights). Whatever follows the block keeps its output ``X^ = X + coef * mask * (W [z; 1])``
+    for its own backward, so keeping ``X`` as well holds two aux-sized tensors per stage. With a link,
+    :class:`AffineUpdate` saves ``X^`` (the same storage) instead, its backward leaves the parts of the
+    sum here, and the marker's backward (:class:`~fopasm._ops.MarkerHidden`, which keeps no ``X``)
+    rebuilds ``X = X^ - coef * mask * (W [z; 1])`` block by block over pixels: one GEMM of rank ``k + 1``
+    per block, in cache, exact to the rounding of ``X^``.
+
+    The update's backward runs first whatever reaches the loss: the regularization loss is tied to
+    ``X^`` (:meth:`after`), so a loss without the views still passes through it (with a zero
+    gradient). The parts are autograd's saved tensors, so ``retain_graph`` and in-place checks work as
+    for any saved tensor; the marker's backward drops them once used. Not for ``torch.compile`` or
+    ``torch.export`` (a Python object between two Functions), nor inside activation checkpointing,
+    which recomputes the block anyway: :class:`~fopasm.FoPASM` links its parts only in eager training.
+    """
+
+    __slots__ = ("parts",)
+
+    def __init__(self) -> None:
+        self.parts: tuple | None = None
+
+    @staticmethod
+    def wanted(aux: Tensor) -> bool:
+        """Whether a block on ``aux`` should link its marker and update: eager, grad on, views present."""
+        return torch.is_grad_enabled() and aux.numel() > 0 and not tracing()
+
+    @staticmethod
+    def after(t: Tensor, out: Tensor) -> Tensor:
+        """``t`` unchanged, but its backward runs ``out``'s first (so the update's backward fills the link)."""
+        return _After.apply(t, out)
+
+    def offer(self, out: Tensor, z1: Tensor, w1c: Tensor, keep: Tensor | None, cl: bool) -> None:
+        """Record ``X^ = X + w1c @ z1`` (masked by ``keep``); detached, so the graph holds no cycle through here."""
+        self.parts = (out.detach(), z1.detach(), w1c.detach(), keep, cl)
+
+    def clear(self) -> None:
+        """Drop the parts (the marker's backward needed no input)."""
+        self.parts = None
+
+    def take(self, shape: torch.Size) -> RebuiltInput:
+        """The rebuilt input of shape ``shape`` (``(b, a, c, n)``), to be read block by block; clears the link."""
+        if self.parts is None:
+            raise RuntimeError(
+                "fopasm: the FoP-ASM block's marker ran backward before its update did, so its input cannot be "
+                "rebuilt; this happens when the block's outputs are cut from the graph in a way fopasm does not "
+                "expect. Build the block with checkpoint=True, which keeps its inputs instead")
+        parts, self.parts = self.parts, None
+        return RebuiltInput(shape, *parts)
+
+
+class _After(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, t, out):
+        return t.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad, None
+
+
+class RebuiltInput:
+    """``X = X^ - coef * mask * (W [z; 1])`` computed on demand for a pixel slice: ``x[..., b]``."""
+
+    __slots__ = ("_keep", "_neg_w1c", "_out", "_z1", "cl", "device", "dtype", "shape")
+
+    def __init__(self, shape: torch.Size, out: Tensor, z1: Tensor, w1c: Tensor, keep: Tensor | None, cl: bool):
+        self.shape, self.dtype, self.device, self.cl = shape, out.dtype, out.device, cl
+        self._out, self._z1, self._keep = out, z1, keep
+        self._neg_w1c = -w1c
+
+    def numel(self) -> int:
+        return math.prod(self.shape)
+
+    def __getitem__(self, index: tuple) -> Tensor:
+        if not (isinstance(index, tuple) and len(index) == 2 and index[0] is Ellipsis and isinstance(index[1], slice)):
+            raise TypeError("RebuiltInput is read as x[..., pixel_slice]")
+        b = index[1]
+        out, z = self._out[..., b], self._z1[..., b]
+        if self._keep is None:
+            x = proj(self._neg_w1c, z, out=out, cl=self.cl)
+        else:
+            x = torch.addcmul(out, proj(self._neg_w1c, z, cl=self.cl), self._keep[..., b].to(out.dtype))
+        return x.unflatten(0, self.shape[:-2])
+
+
+class SquaredError(torch.autograd.Function):
+    """``||x - (w @ z + bias)||^2`` summed: ``x``: ``(B, c, n)``, ``z``: ``(B, k, n)``; saves no residual.
+
+    Backward recomputes ``e = x - w z - bias`` (one GEMM) instead of keeping it from the forward.
+    """
+
+    @staticmethod
+    def forward(ctx, x, z, w, bias):
+        e = _residual(x, z, w, bias)
+        ctx.save_for_backward(x, z, w, bias)
+        return torch.dot(e.flatten(), e.flatten())
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, z, w, bias = ctx.saved_tensors
+        e = _residual(x, z, w, bias).mul_(2 * grad)
+        grad_z = proj(-w.t(), e) if ctx.needs_input_grad[1] else None
+        grad_w = -torch.matmul(e, z.transpose(-1, -2)).sum(0) if ctx.needs_input_grad[2] else None
+        grad_bias = -e.sum((0, 2)) if bias is not None and ctx.needs_input_grad[3] else None
+        return e, grad_z, grad_w, grad_bias
+
+
+def _residual(x: Tensor, z: Tensor, w: Tensor, bias: Tensor | None) -> Tensor:
+    e = proj(-w, z, out=x)
+    return e if bias is None else e.sub_(bias[:, None].to(e.dtype))
