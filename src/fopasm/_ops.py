@@ -97,13 +97,21 @@ def _lse_(d: Tensor, tau: float) -> Tensor:
     # Every exponent <= 0, so finite in every dtype. The floor keeps exp() out of subnormal results,
     # which x86 computes up to 70x slower; a term below e^-80 of the largest one (which contributes 1)
     # is below float32 and float64 resolution, so the sum is unchanged.
-    s = d.sub_(m).mul_(1.0 / tau).clamp_(min=_EXP_FLOOR).exp_().sum(dim=-2, keepdim=True)
+    s = _shift_scale_(d, m, tau).clamp_(min=_EXP_FLOOR).exp_().sum(dim=-2, keepdim=True)
     return s.log_().mul_(tau).add_(m)
 
 
 def _softmax_weights(x: Tensor, x1: Tensor | None, p: Tensor, tau: float) -> Tensor:
     """``dP/dD = exp((D - P) / tau)``, recomputed from the inputs (a fresh tensor)."""
-    return _diff(x, x1).sub_(p).mul_(1.0 / tau).clamp_(min=_EXP_FLOOR).exp_()
+    return _shift_scale_(_diff(x, x1), p, tau).clamp_(min=_EXP_FLOOR).exp_()
+
+
+def _shift_scale_(d: Tensor, m: Tensor, tau: float) -> Tensor:
+    """``(d - m) / tau`` in place: one pass in float32/64; two in 16-bit types, where ``m / tau`` rounded
+    on its own could push the largest exponent far above 0 (and ``exp`` to inf)."""
+    if d.dtype in (torch.float32, torch.float64):
+        return torch.add(m * (-1.0 / tau), d, alpha=1.0 / tau, out=d)
+    return d.sub_(m).mul_(1.0 / tau)
 
 
 def tracing() -> bool:

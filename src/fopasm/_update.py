@@ -17,7 +17,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._ops import _pixel_blocks, channels_last, proj, proj_add_, tracing
+from ._ops import _pixel_blocks, channels_last, proj, tracing
 
 __all__ = ["AffineUpdate", "InputFromOutput", "SquaredError", "dropout_keep_mask"]
 
@@ -73,22 +73,15 @@ class AffineUpdate(torch.autograd.Function):
         keep, rate = dropout_keep_mask(x.shape, p, x.device, cl) if p > 0 else (None, 1.0)
         w1c = (w1 * (gamma / rate)).to(z1.dtype)
 
-        def block(b: slice) -> Tensor:
-            if keep is None:
-                return proj(w1c, z1[..., b], out=x[..., b], cl=cl)  # x + w z in the GEMM itself
-            return torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype))
-
         blocks = _pixel_blocks(x.shape[-1], x[..., :1].numel())
-        if len(blocks) == 1:
-            out = block(blocks[0])
+        if keep is None:  # one GEMM into a fresh result in the layout of x, then x added: two passes
+            out = proj(w1c, z1, cl=cl).add_(x)  # (small-k GEMMs per pixel block cost more than they save)
+        elif len(blocks) == 1:
+            out = torch.addcmul(x, proj(w1c, z1, cl=cl), keep.to(x.dtype))
         else:  # each block written straight into the result: one pass over it
             out = torch.empty_like(x)
             for b in blocks:
-                o, zb = out[..., b], z1[..., b]
-                if keep is None:
-                    proj_add_(o.copy_(x[..., b]), w1c, zb)
-                else:
-                    torch.addcmul(x[..., b], proj(w1c, zb, cl=cl), keep[..., b].to(x.dtype), out=o)
+                torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype), out=out[..., b])
         ctx.save_for_backward(z1, w1, gamma, keep, out if link is not None else None)
         ctx.rate, ctx.has_bias, ctx.k, ctx.cl, ctx.link = rate, bias is not None, z.shape[1], cl, link
         return out
