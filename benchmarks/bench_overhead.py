@@ -1,6 +1,6 @@
 """What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
 
-    python benchmarks/bench_overhead.py [--threads 1] [--repeats 5] [--size 480 640] [--views 5]
+    python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for batch 1. The two
@@ -8,7 +8,7 @@ models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits bo
 ``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
 warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
 set's high-water mark above the one before the run (see ``_common.peak_memory_of``).
-Writes results/overhead.{md,json}.
+Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -82,8 +83,9 @@ def peak_memory(name: str, mode: str, args) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=1, help="CPU threads (default 1, the stable setting)")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=15,
+                        help="alternations (default 15: with fewer, this machine's drift dominates the training-step ratio)")
+    parser.add_argument("--warmup", type=int, default=3, help="warm-up runs of each model (default 3)")
     parser.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
     parser.add_argument("--views", type=int, default=5)
     parser.add_argument("--variant", default="b2")
@@ -94,6 +96,7 @@ def main() -> None:
                              "in this process; run it with MALLOC_MMAP_THRESHOLD_=65536 MALLOC_TRIM_THRESHOLD_=0 as the "
                              "full benchmark does")
     parser.add_argument("--mode", choices=("forward", "train_step"), default="train_step")
+    parser.add_argument("--name", default="overhead", help="results/<name>.{md,json} (default overhead)")
     args = parser.parse_args()
     if args.child:
         return peak_memory_child(args)
@@ -126,15 +129,28 @@ def main() -> None:
     def pct(a, b):
         return f"{100 * (a / b - 1):+.2f}%"
 
+    def paired(t):
+        """Median and range of the per-round ratios lfx/cmnext: adjacent runs, so slow drift cancels."""
+        r = sorted(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
+        return {"median": statistics.median(r), "min": r[0], "max": r[-1]}
+
+    ratios = {"forward": paired(fwd), **({"train": paired(train)} if train else {})}
+
     rows = [
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
         ["GMACs", f"{macs['cmnext'] / 1e9:.2f}", f"{macs['lfx'] / 1e9:.2f}", pct(macs["lfx"], macs["cmnext"])],
         ["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
          pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])],
     ]
+    def paired_row(label, r):
+        return [f"{label}, median of per-round ratios (range)", "", "",
+                f"{pct(r['median'], 1)} ({pct(r['min'], 1)} to {pct(r['max'], 1)})"]
+
+    rows.append(paired_row("forward", ratios["forward"]))
     if train:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])
+        rows.append(paired_row("training step", ratios["train"]))
     for mode in ("forward", "train_step"):
         rows.append([f"peak memory above weights and state, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
                      f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])
@@ -142,11 +158,12 @@ def main() -> None:
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
           f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch 1, device {args.device}, "
           f"{args.threads} thread(s); latencies are medians of {args.repeats} alternating runs after "
-          f"{args.warmup} warm-up run(s).\n\n"
+          f"{args.warmup} warm-up run(s); the per-round ratios pair each LFX run with the CMNeXt run beside "
+          f"it.\n\n"
           + markdown_table(["", f"CMNeXt-{args.variant.upper()}", f"LFX-{args.variant.upper()}", "LFX vs CMNeXt"], rows)
           + f"\n\nMachine: `{info}`\n")
-    print(write_results("overhead", md, {"machine": info, "params": params, "macs": macs, "forward": fwd,
-                                         "train": train, "memory": memory, "args": vars(args)}))
+    print(write_results(args.name, md, {"machine": info, "params": params, "macs": macs, "forward": fwd,
+                                         "train": train, "ratios": ratios, "memory": memory, "args": vars(args)}))
 
 
 if __name__ == "__main__":
