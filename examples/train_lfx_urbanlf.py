@@ -54,8 +54,8 @@ REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr
 SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 10, "batch_size": 8, "lr": 1e-3, "warmup": 40,
              "eval_every": 2, "num_samples": 320}
 
-MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread): 335 s after an 81 s install, val mIoU
-    85.96 against an all-background level of 40.16; --model center, same budget: 40.43."""
+MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread): 241 s after a 63 s install, val mIoU
+    85.92 against an all-background level of 40.16; --model center, same budget: 40.43."""
 
 EPILOG = f"""recipes (flags left unset take these):
   real data (--data-root): MiT-{REAL['variant']} (pass --pretrained mit_b2.pth), {REAL['size'][0]}x{REAL['size'][1]}
