@@ -133,10 +133,11 @@ class FoPASM(nn.Module):
             # In eager training the marker keeps no copy of aux: its backward rebuilds it from new_aux,
             # which whatever follows the block keeps (not inside checkpointing, which recomputes anyway).
             mk = self.marker
-            link = InputFromOutput() if not (self.checkpoint or mk.lowpass > 1) and InputFromOutput.wanted(aux) else None
+            linked = not (self.checkpoint or mk.lowpass > 1) and InputFromOutput.wanted(aux)
+            link = InputFromOutput() if linked else None
+            hidden = mk.hidden(center, aux, activate=False, link=link)
             new_center, new_aux, sse = self.subspace.forward_factored(
-                center, aux, mk.hidden(center, aux, activate=False, link=link), mk.up.weight[:, :, 0, 0], mk.up.bias,
-                mk.act, link=link)
+                center, aux, hidden, mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act, link=link)
             if self.reg is None or sse is None:
                 return FoPASMOutput(new_center, new_aux, self._zero_loss(center))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))

@@ -122,7 +122,9 @@ class FoPMarker(nn.Module):
         bias = _add_optional(self.down.bias, None if self.proj.bias is None else w_z @ self.proj.bias)
         return w_x, w_phi, bias
 
-    def hidden(self, center: Tensor, aux: Tensor, activate: bool = True, link: InputFromOutput | None = None) -> Tensor:
+    def hidden(
+        self, center: Tensor, aux: Tensor, activate: bool = True, link: InputFromOutput | None = None,
+    ) -> Tensor:
         """``g_s = act(W_down([Z_s, X_s]))`` of every auxiliary view, pixels flattened: ``(b, a, hidden_dim, h*w)``.
 
         The residual is ``r_s = W_up g_s``; :class:`~fopasm.FoPASM` keeps it in this factored form.
