@@ -12,8 +12,6 @@ Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1,
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -60,8 +58,9 @@ class AffineUpdate(torch.autograd.Function):
     ``w``: ``(c, k)``; ``bias``: ``(c,)`` or None; ``gamma``: 0-dim; ``p``: the dropout rate (0 = off);
     ``link``: an :class:`InputFromOutput` the marker's backward rebuilds ``x`` from, or None.
     The residual ``w @ z + bias`` is never saved: backward recomputes nothing aux-sized but
-    ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma. Both
-    directions run block by block over pixels, so the residual and ``mask * dL/dout`` live in cache.
+    ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma. The
+    backward, and the forward with dropout, run block by block over pixels, so the residual and
+    ``mask * dL/dout`` live in cache; the forward without dropout is one GEMM and an add.
     """
 
     @staticmethod
@@ -184,9 +183,6 @@ class RebuiltInput:
         self.shape, self.dtype, self.device, self.cl = shape, out.dtype, out.device, cl
         self._out, self._z1, self._keep = out, z1, keep
         self._neg_w1c = -w1c
-
-    def numel(self) -> int:
-        return math.prod(self.shape)
 
     def __getitem__(self, index: tuple) -> Tensor:
         if not (isinstance(index, tuple) and len(index) == 2 and index[0] is Ellipsis and isinstance(index[1], slice)):
