@@ -72,14 +72,11 @@ class AffineUpdate(torch.autograd.Function):
         keep, rate = dropout_keep_mask(x.shape, p, x.device, cl) if p > 0 else (None, 1.0)
         w1c = (w1 * (gamma / rate)).to(z1.dtype)
 
-        blocks = _pixel_blocks(x.shape[-1], x[..., :1].numel())
         if keep is None:  # one GEMM into a fresh result in the layout of x, then x added: two passes
             out = proj(w1c, z1, cl=cl).add_(x)  # (small-k GEMMs per pixel block cost more than they save)
-        elif len(blocks) == 1:
-            out = torch.addcmul(x, proj(w1c, z1, cl=cl), keep.to(x.dtype))
-        else:  # each block written straight into the result: one pass over it
+        else:  # block by block, each written straight into the result: one pass over it
             out = torch.empty_like(x)
-            for b in blocks:
+            for b in _pixel_blocks(x.shape[-1], x[..., :1].numel()):
                 torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype), out=out[..., b])
         ctx.save_for_backward(z1, w1, gamma, keep, out if link is not None else None)
         ctx.rate, ctx.has_bias, ctx.k, ctx.cl, ctx.link = rate, bias is not None, z.shape[1], cl, link
@@ -87,10 +84,10 @@ class AffineUpdate(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        z1, w1, gamma, keep, out = ctx.saved_tensors
+        z1, w1, gamma, keep, x_hat = ctx.saved_tensors
         coef = gamma / ctx.rate
         if ctx.link is not None:  # the saved parts (autograd checked them), for the marker's backward
-            ctx.link.offer(out, z1, (w1 * coef).to(z1.dtype), keep, ctx.cl)
+            ctx.link.offer(x_hat, z1, (w1 * coef).to(z1.dtype), keep, ctx.cl)
         w_t = (w1[:, : ctx.k] * coef).t()
         need_z = ctx.needs_input_grad[1]
         qs = []
@@ -177,10 +174,10 @@ class _After(torch.autograd.Function):
 class RebuiltInput:
     """``X = X^ - coef * mask * (W [z; 1])`` computed on demand for a pixel slice: ``x[..., b]``."""
 
-    __slots__ = ("_keep", "_neg_w1c", "_out", "_z1", "cl", "device", "dtype", "shape")
+    __slots__ = ("_keep", "_neg_w1c", "_out", "_z1", "cl", "device", "shape")
 
     def __init__(self, shape: torch.Size, out: Tensor, z1: Tensor, w1c: Tensor, keep: Tensor | None, cl: bool):
-        self.shape, self.dtype, self.device, self.cl = shape, out.dtype, out.device, cl
+        self.shape, self.device, self.cl = shape, out.device, cl
         self._out, self._z1, self._keep = out, z1, keep
         self._neg_w1c = -w1c
 
