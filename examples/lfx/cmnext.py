@@ -9,6 +9,12 @@ architecture.md Part B §3.2 (DELIVER's CMNeXt). Per stage i, with M auxiliary v
 
 Views are a tensor dimension: every per-view weight is stacked along a leading view axis, so one call serves
 any ``a <= M`` views (view j always uses weights j).
+
+Memory layout: the branch keeps its maps channels-last (each view's ``(c, h, w)`` map stored as
+``(h, w, c)``), the layout its LayerNorms produce for free. On CPU the PPX blocks run about 2x faster on
+channels-last maps than on NCHW ones (their average pools 3-6x; one thread, MiT-B2 stage sizes), the norms
+need no transposing copy, and the hub's max over views reads contiguous memory. Any input layout gives the
+same values (up to float rounding).
 """
 
 from __future__ import annotations
@@ -32,9 +38,11 @@ def _check_aux(x: Tensor, channels: int, num_views: int, name: str) -> None:
         raise FoPASMError(f"{name} was built for at most {num_views} auxiliary views, got a={x.shape[1]}")
 
 
-def _layer_norm_channels(x: Tensor, eps: float) -> Tensor:
-    """Normalise over the channel axis (dim -3) without affine parameters."""
-    return F.layer_norm(x.movedim(-3, -1), x.shape[-3:-2], eps=eps).movedim(-1, -3)
+def _layer_norm_channels(
+    x: Tensor, eps: float, weight: Tensor | None = None, bias: Tensor | None = None
+) -> Tensor:
+    """Normalise over the channel axis (dim -3); the result is channels-last (no copy for channels-last x)."""
+    return F.layer_norm(x.movedim(-3, -1), x.shape[-3:-2], weight, bias, eps).movedim(-1, -3)
 
 
 class ChannelLayerNorm(nn.Module):
@@ -54,7 +62,7 @@ class ChannelLayerNorm(nn.Module):
         nn.init.zeros_(self.bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        return _layer_norm_channels(x, self.eps) * self.weight[:, None, None] + self.bias[:, None, None]
+        return _layer_norm_channels(x, self.eps, self.weight, self.bias)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, eps={self.eps}"
@@ -79,8 +87,9 @@ class PerViewLayerNorm(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         _check_aux(x, self.channels, self.num_views, "PerViewLayerNorm")
         a = x.shape[1]
-        w, b = self.weight[:a, :, None, None], self.bias[:a, :, None, None]
-        return _layer_norm_channels(x, self.eps) * w + b
+        normed = F.layer_norm(x.movedim(-3, -1), x.shape[-3:-2], eps=self.eps)  # (b, a, h, w, c)
+        w, b = self.weight[:a, None, None], self.bias[:a, None, None]
+        return torch.addcmul(b, normed, w).movedim(-1, -3)  # channels-last per view
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, num_views={self.num_views}, eps={self.eps}"
@@ -112,7 +121,8 @@ class PatchEmbedParallel(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         _check_aux(x, self.proj.in_channels, self.norm.num_views, "PatchEmbedParallel")
         b, a = x.shape[:2]
-        y = self.proj(x.flatten(0, 1)).unflatten(0, (b, a))
+        # channels-last in, channels-last out: 2.4x faster at stage 1, the copy of the image included
+        y = self.proj(x.flatten(0, 1).contiguous(memory_format=torch.channels_last)).unflatten(0, (b, a))
         return self.norm(y)
 
 
@@ -150,7 +160,8 @@ class SelfQueryHub(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         _check_aux(x, self.channels, self.num_views, "SelfQueryHub")
         b, a, c, h, w = x.shape
-        flat = x.reshape(b, a * c, h, w)
+        # views and channels side by side as one channels-last (b, a*c, h, w) map: one copy, one grouped conv
+        flat = x.permute(0, 3, 4, 1, 2).reshape(b, h, w, a * c).permute(0, 3, 1, 2)
         t = F.conv2d(
             flat, self.dw_weight[:a].flatten(0, 1), self.dw_bias[:a].flatten(), padding=1, groups=a * c
         )
@@ -158,7 +169,8 @@ class SelfQueryHub(nn.Module):
             F.conv2d(t, self.score_weight[:a].flatten(0, 1), self.score_bias[:a].flatten(), groups=a)
         )
         weighted = x + score.unsqueeze(2) * x
-        return weighted, weighted.amax(dim=1)
+        # the max over views of channels-last maps, computed where the views are the outer axis
+        return weighted, weighted.movedim(2, -1).amax(dim=1).movedim(-1, 1)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, num_views={self.num_views}"
@@ -176,7 +188,9 @@ class PoolingAttention(nn.Module):
 
     def forward(self, u: Tensor) -> Tensor:
         t = self.dw(u)
-        ms = t + sum(F.avg_pool2d(t, k, 1, k // 2, count_include_pad=False) for k in self.pools)
+        ms = t
+        for k in self.pools:  # t + Avg3 + Avg7 + Avg11, summed in CMNeXt's order
+            ms = ms + F.avg_pool2d(t, k, 1, k // 2, count_include_pad=False)
         return torch.sigmoid(self.proj(ms)) * u + u
 
 
