@@ -1,9 +1,10 @@
 """What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
+        [--variant b2] [--batch 1] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
-no grad), training-step latency (forward, backward, AdamW step) and peak memory, for batch 1. The two
+no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
 models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits both alike; medians of
 ``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
 warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
@@ -60,8 +61,8 @@ def peak_memory_child(args) -> None:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     model = build(args.child, args.variant, args.views, device)
-    x = torch.randn(1, args.views, 3, *args.size, device=device)
-    target = torch.randint(0, 14, (1, *args.size), device=device)
+    x = torch.randn(args.batch, args.views, 3, *args.size, device=device)
+    target = torch.randint(0, 14, (args.batch, *args.size), device=device)
     if args.mode == "train_step":
         run = train_step_fn(model, x, target)
     else:
@@ -73,7 +74,7 @@ def peak_memory_child(args) -> None:
 
 
 def peak_memory(name: str, mode: str, args) -> int:
-    cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant,
+    cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant, "--batch", str(args.batch),
            "--views", str(args.views), "--size", *map(str, args.size), "--threads", str(args.threads),
            "--device", args.device]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **MEMORY_ENV}).stdout
@@ -89,6 +90,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
     parser.add_argument("--views", type=int, default=5)
     parser.add_argument("--variant", default="b2")
+    parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -103,8 +105,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     models = {name: build(name, args.variant, args.views, device) for name in ("lfx", "cmnext")}
-    x = torch.randn(1, args.views, 3, *args.size, device=device)
-    target = torch.randint(0, 14, (1, *args.size), device=device)
+    x = torch.randn(args.batch, args.views, 3, *args.size, device=device)
+    target = torch.randint(0, 14, (args.batch, *args.size), device=device)
     params = {n: sum(p.numel() for p in m.parameters()) for n, m in models.items()}
     macs = {n: count_macs(m, x) for n, m in models.items()}
     print("params", params, "MACs", macs, flush=True)
@@ -156,7 +158,7 @@ def main() -> None:
                      f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])
     info = machine(args.threads)
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
-          f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch 1, device {args.device}, "
+          f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch {args.batch}, device {args.device}, "
           f"{args.threads} thread(s); latencies are medians of {args.repeats} alternating runs after "
           f"{args.warmup} warm-up run(s); the per-round ratios pair each LFX run with the CMNeXt run beside "
           f"it.\n\n"

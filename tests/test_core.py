@@ -27,6 +27,32 @@ def randomize(block, seed=0):
     return block
 
 
+@pytest.fixture(scope="module", autouse=True, params=["flat", "blocked"])
+def path(request):
+    """Every property below holds on both execution paths (``fopasm.impl``): whole tensors and pixel blocks."""
+    with fopasm.impl(request.param):
+        yield request.param
+
+
+def keep_masks(path, seed, p, center_shape, aux_shape):
+    """The dropout keep masks (center, aux, keep rate) a training block on the CPU draws after ``torch.manual_seed(seed)``.
+
+    Both paths draw sixteen random bits per element (``dropout_keep_mask``): the flat path one mask
+    over all views ``(b * (1 + a), c, n)``, the blocked path the aux views' and then the center's.
+    """
+    from fopasm._update import dropout_keep_mask
+
+    torch.manual_seed(seed)
+    (b, a), (c, n) = aux_shape[:2], (center_shape[1], math.prod(center_shape[2:]))
+    if path == "flat":
+        keep, rate = dropout_keep_mask(torch.Size([b * (a + 1), c, n]), p, "cpu")
+        keep = keep.view(b, a + 1, *center_shape[1:]).float()
+        return keep[:, 0], keep[:, 1:], rate
+    keep_aux, rate = dropout_keep_mask(torch.Size([b * a, c, n]), p, "cpu")
+    keep_c, _ = dropout_keep_mask(torch.Size([b, c, n]), p, "cpu")
+    return keep_c.view(center_shape).float(), keep_aux.view(aux_shape).float(), rate
+
+
 # The rewrite's guard: the core properties run at least 100 examples whatever the profile says.
 core = settings(max_examples=max(100, settings.default.max_examples))
 shapes = st.tuples(st.integers(1, 3), st.integers(0, 4), st.integers(1, 12), st.integers(1, 7), st.integers(1, 7))
@@ -138,25 +164,18 @@ def test_matches_naive_per_view_reference(shape, seed, options, train):
 @core
 @given(st.integers(1, 2), st.integers(0, 4), st.sampled_from([8, 32, 64]), st.integers(1, 9), st.integers(0, 2**16),
        st.sampled_from([0.0, 0.1, 0.5]))
-def test_float32_matches_reference_with_dropout(b, a, c, hw, seed, drop):
+def test_float32_matches_reference_with_dropout(path, b, a, c, hw, seed, drop):
     """float32 to 1e-5 of each tensor's scale (parameter gradients, sums over every pixel, 1e-4), dropout on.
 
     The reference uses the block's own keep masks (the same random draws) and runs in float64 on the
     same float32 values, so the error measured is fopasm's own (without dropout the previous release
     was up to 1.7e-5 off by the same measure).
     """
-    from fopasm._update import dropout_keep_mask
-
     block = randomize(FoPASM(c, drop=drop), seed).train()
     center, aux = randn(seed, b, c, hw, hw + 1, dtype=torch.float32), randn(seed + 1, b, a, c, hw, hw + 1,
                                                                                dtype=torch.float32)
-    keep = None
-    if drop > 0:
-        torch.manual_seed(seed)
-        keep_aux, rate = dropout_keep_mask(aux.flatten(0, 1).flatten(-2).shape, drop, aux.device)
-        keep_c, _ = dropout_keep_mask(center.flatten(-2).shape, drop, aux.device)
-        keep = (keep_c.view_as(center).float(), keep_aux.view_as(aux).float(), rate)
-        torch.manual_seed(seed)
+    keep = keep_masks(path, seed, drop, center.shape, aux.shape) if drop > 0 else None
+    torch.manual_seed(seed)
     got, got_grads = block_grads(block, center, aux)
     # The reference in float64 from the same float32 values: the error measured is fopasm's alone.
     ref = copy.deepcopy(block).double()
@@ -261,7 +280,7 @@ def printed_macs(block, a, n):
     return a * n * marker + (a + 1) * n * 2 * sub.channels * sub.rank
 
 
-def test_parameters_and_macs_reproduce_the_paper():
+def test_parameters_and_macs_reproduce_the_paper(path):
     from torch.utils.flop_counter import FlopCounterMode
     paper = {64: 3.52e3, 128: 11.10e3, 320: 66.06e3, 512: 167e3}
     sizes = {64: (120, 160), 128: (60, 80), 320: (30, 40), 512: (15, 20)}
@@ -278,8 +297,9 @@ def test_parameters_and_macs_reproduce_the_paper():
         computed += counter.get_total_flops() / 2
     assert abs(total - 0.248e6) / 0.248e6 < 0.02, total
     assert abs(macs - 1.043e9) / 1.043e9 < 0.05, macs
-    # fopasm computes the same maps with fewer: W_q folded into W_down, the residuals kept factored.
-    assert computed < 0.8 * macs, (computed, macs)
+    # fopasm computes the same maps with fewer: W_q folded into W_down, and on the blocked path the
+    # residuals kept factored (the flat path forms r_s, one GEMM of few kernels instead of several).
+    assert computed < (0.8 if path == "blocked" else 0.98) * macs, (computed, macs)
 
 
 @pytest.mark.parametrize("options", ABLATIONS + [dict(marker_lowpass=3), dict(residual_lowpass=3), dict(marker=False)])
@@ -519,6 +539,11 @@ def test_large_maps_take_the_blocked_path_with_the_same_result(channels_last):
 
     c, h, w = 16, 128, 160
     assert len(_pixel_blocks(h * w, 4 * c)) > 1
+    with fopasm.impl("auto"):  # the choice itself: CPU and a map over 4 Mi floats
+        _large_maps_blocked(c, h, w, channels_last)
+
+
+def _large_maps_blocked(c, h, w, channels_last):
     block = randomize(FoPASM(c, drop=0.0, dtype=torch.float64), 3).train()
     center, aux = randn(0, 1, c, h, w), randn(1, 1, 4, c, h, w)
     if channels_last:

@@ -12,7 +12,15 @@ import pytest
 import torch
 from test_core import assert_all_close, block_grads, randn, randomize, reference_grads
 
+import fopasm
 from fopasm import FoPASM
+
+
+@pytest.fixture(autouse=True)
+def blocked_path():
+    """The rebuilt input is the blocked path's (the flat one lets autograd keep what it needs)."""
+    with fopasm.impl("blocked"):
+        yield
 
 
 def saved_storages(fn):

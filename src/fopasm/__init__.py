@@ -14,6 +14,7 @@ from .adapters import adapter_parameter_counts, freeze_backbone, load_adapter, p
 from .block import FoPASM, FoPASMOutput
 from .discovery import StageInfo, find_stages
 from .fusion import ViewFusion
+from ._impl import get_impl, impl
 from .marker import FoPMarker
 from .subspace import ManifoldSubspace, SubspaceOutput, SubspaceRegularization
 from .wrap import LightFieldBackbone, WrapOutput, wrap
@@ -36,6 +37,8 @@ __all__ = [
     "find_stages",
     "freeze_backbone",
     "functional",
+    "get_impl",
+    "impl",
     "lightfield",
     "load_adapter",
     "print_trainable_parameters",

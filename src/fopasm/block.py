@@ -13,6 +13,9 @@ import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
 
+from ._flat import flat_block
+from ._impl import use_blocked
+from ._ops import tracing
 from ._update import InputFromOutput
 from .functional import check_views
 from .marker import FoPMarker, check_marker_options
@@ -128,6 +131,10 @@ class FoPASM(nn.Module):
         return self._forward(center, aux)
 
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
+        if self.marker is not None and self.subspace.lowpass <= 1 and \
+                not use_blocked(aux.device.type, aux.numel(), tracing()):
+            new_center, new_aux, loss = flat_block(self, center, aux)  # whole tensors, few operators
+            return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
             # In eager training the marker keeps no copy of aux: its backward rebuilds it from new_aux,

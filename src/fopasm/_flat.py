@@ -1,0 +1,150 @@
+"""The FoP-ASM block on whole tensors with few operators: the path for GPUs, small maps and compilers.
+
+The same equations as the block-by-block Functions of :mod:`fopasm._ops` and :mod:`fopasm._update`
+(LFX, Sec. III-D), written as one straight line of standard operators that autograd differentiates:
+
+    D = X - X_c;  Phi = mean_c D + tau * logsumexp_c(D / tau)       (merge="add")
+    h = W_x X + w_phi Phi + b_h                                      (W_q folded into W_down: w_phi, b_h)
+    r = W_up act(h) + b_up                                           the angular residual
+    r* = {X_c, r_2..r_S};  r^S = W_up^S (W_down^S r* + b_down^S) + b_up^S
+    X^ = X + gamma * Dropout(r^S);  L_reg = ||r* - r^S||^2 / (S*C*H*W)
+
+Every GEMM is one batched call with its bias as the accumulator (``baddbmm``), the weights
+broadcast over the views (a view, no copy) and read from the convolutions' 4-d weights by
+``flatten`` (whose gradient is a view too); the center and the auxiliary views go through the
+subspace as one batch, so each weight enters the graph once. No pixel-block loops: one block at
+MiT-B2's stage-1 shape dispatches about 20 operators forward and 70 forward and backward, whatever
+the map size (``benchmarks/bench_dispatch.py``). On a GPU each is at least one kernel launch; under
+``torch.compile`` the element-wise chains fuse. What this path gives up against the blocked one is
+memory and arithmetic: autograd keeps the residuals ``r`` of every view for backward, and ``r`` is
+formed (the blocked path keeps it factored).
+
+Two steps differ on the CPU in eager mode, where x86 computes subnormal results of ``exp`` up to 70x
+slower and ``bernoulli_`` is slow: the log-sum-exp's inputs are floored 80 below the channel maximum
+(a term below ``e^-80`` of the largest is below float32 resolution), and dropout draws 16-bit keep
+masks (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views). Elsewhere it is
+``torch.logsumexp`` and ``torch.native_dropout`` (one fused kernel).
+
+Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1, any strides.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._ops import _EXP_FLOOR, like_layout, tracing
+from ._update import dropout_keep_mask
+
+__all__ = ["flat_block"]
+
+
+def _gemm(w: Tensor, x: Tensor, b: Tensor | None) -> Tensor:
+    """``w @ x + b`` over ``x``: ``(B, i, n)``, ``w``: ``(o, i)``, ``b``: ``(o,)`` or ``(B, o, n)`` -> ``(B, o, n)``."""
+    wb = w.to(x.dtype).expand(x.shape[0], *w.shape)
+    if b is None:
+        return torch.bmm(wb, x)
+    return torch.baddbmm(b.to(x.dtype)[:, None] if b.dim() == 1 else b, wb, x)
+
+
+def _marker(mk, x: Tensor, x1: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
+    """Phi of every view, ``(b, a, 1 or 2, n)``, from ``x``: ``(b, a, c, n)``, ``x1``: ``(b, 1, c, n)``."""
+    diff = x - x1
+    if mk.lowpass > 1:
+        from .functional import avg_lowpass  # the low-pass acts on D itself
+
+        diff = avg_lowpass(diff.unflatten(-1, hw), mk.lowpass).flatten(-2)
+    if diff.dtype == torch.float16 and mk.lse_pool:  # D / tau overflows float16 for |D| > 4.6e3
+        diff = diff.float()
+    pools = [diff.mean(dim=-2, keepdim=True)] if mk.mean_pool else []
+    if mk.lse_pool:
+        scaled = diff * (1.0 / mk.tau)
+        if cpu:  # exp() never sees an exponent below -80: no subnormal results. In place and outside
+            # autograd: a floored term's gradient, its softmax weight, is below e^-80 either way.
+            with torch.no_grad():
+                torch.maximum(scaled, scaled.amax(dim=-2, keepdim=True).add_(_EXP_FLOOR), out=scaled)
+        lse = torch.logsumexp(scaled, dim=-2, keepdim=True)
+        if mk.mean_pool and mk.merge == "add":
+            return torch.add(pools[0], lse, alpha=mk.tau)  # A + P in one step
+        pools.append(lse * mk.tau)
+    return pools[0] if len(pools) == 1 else torch.cat(pools, dim=-2)
+
+
+def _hidden(mk, x: Tensor, phi: Tensor) -> Tensor:
+    """``h = W_x X + w_phi Phi + b_h``: ``(b*a, hid, n)``; ``Z = W_q Phi`` is folded into the weights."""
+    c, d = x.shape[-2], mk.embed_dim
+    w_z, w_x = mk.down.weight.flatten(1).split([d, c], dim=1)
+    w_phi = w_z @ mk.proj.weight.flatten(1)  # (hid, 1 or 2)
+    b_h = mk.down.bias
+    if mk.proj.bias is not None:
+        b_h = w_z @ mk.proj.bias if b_h is None else torch.addmv(b_h, w_z, mk.proj.bias)
+    h = _gemm(w_phi, phi.flatten(0, 1).to(x.dtype), b_h)  # a rank-1 (or -2) GEMM with the bias
+    return _gemm(w_x, x.flatten(0, 1), h)
+
+
+class _MaskedUpdate(torch.autograd.Function):
+    """``views + gamma / rate * keep * r`` with a 16-bit keep mask drawn here (the CPU's eager dropout)."""
+
+    @staticmethod
+    def forward(ctx, views: Tensor, r: Tensor, gamma: Tensor, p: float):
+        keep, rate = dropout_keep_mask(r.shape, p, r.device)
+        keep = keep.to(r.dtype)
+        coef = gamma.item() / rate
+        ctx.save_for_backward(r, keep)
+        ctx.coef, ctx.rate = coef, rate
+        return torch.addcmul(views, r, keep, value=coef)
+
+    @staticmethod
+    def backward(ctx, grad):
+        r, keep = ctx.saved_tensors
+        masked = grad * keep
+        grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1)).mul_(1.0 / ctx.rate) if ctx.needs_input_grad[2] \
+            else None
+        return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
+
+
+def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Tensor:
+    """``X^ = X + gamma * Dropout_p(r)``."""
+    if p > 0 and cpu:
+        return _MaskedUpdate.apply(views, r, gamma, p)
+    r = torch.native_dropout(r, p, True)[0] if p > 0 else r
+    return torch.addcmul(views, r, gamma.to(r.dtype))
+
+
+def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
+    """``cat([x1, x], dim=1)`` flattened to ``(b*s, c, n)``, channels-last (NHWC) when ``x`` is."""
+    if x.shape[-1] > 1 and x.shape[-2] > 1 and x.stride(-2) == 1:
+        return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)], dim=1).flatten(0, 1).transpose(-1, -2)
+    return torch.cat([x1, x], dim=1).flatten(0, 1)
+
+
+def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` with its marker on, on whole tensors.
+
+    ``reg_loss`` is None when the block has no regularization.
+    """
+    mk, sub = block.marker, block.subspace
+    b, a, c, hh, ww = aux.shape
+    cpu = aux.device.type == "cpu" and not tracing()
+    x, x1 = aux.flatten(-2), center.flatten(-2).unsqueeze(1)  # (b, a, c, n), (b, 1, c, n)
+    h = _hidden(mk, x, _marker(mk, x, x1, (hh, ww), cpu))  # (b*a, hid, n)
+    r = _gemm(mk.up.weight.flatten(1), mk.act(h), mk.up.bias).unflatten(0, (b, a))  # (b, a, c, n)
+    p = sub.drop.p if sub.training else 0.0
+    if not sub.project:  # the residuals update the auxiliary views directly; the center passes
+        return center, _update(x, r, sub.gamma, p, cpu).reshape(aux.shape), None
+    r_star = torch.cat([x1.to(r.dtype), r], dim=1).flatten(0, 1)  # (b*s, c, n)
+    w_d, w_u = sub.down.weight.flatten(1), sub.up.weight.flatten(1)
+    r_proj = _gemm(w_u, _gemm(w_d, r_star, sub.down.bias), sub.up.bias)  # r^S of every view
+    views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
+    out = _update(views, r_proj, sub.gamma, p, cpu).unflatten(0, (b, a + 1))
+    center_hat, aux_hat = out.split([1, a], dim=1)  # one gradient op (a cat), not two zero-filled ones
+    # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
+    # on the same strides as without the block.
+    center_hat = like_layout(center_hat.squeeze(1), x1.squeeze(1)).reshape(center.shape)
+    aux_hat = aux_hat.reshape(aux.shape)
+    if block.reg is None:
+        return center_hat, aux_hat, None
+    # ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast)
+    loss = torch.nn.functional.mse_loss(r_star.float(), r_proj.float()) if r_star.dtype in (
+        torch.float16, torch.bfloat16) else torch.nn.functional.mse_loss(r_star, r_proj)
+    return center_hat, aux_hat, loss if block.reg.weight == 1.0 else loss * block.reg.weight

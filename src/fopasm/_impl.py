@@ -1,0 +1,69 @@
+"""Which execution path the FoP-ASM block takes: ``flat`` (whole tensors) or ``blocked`` (pixel blocks).
+
+Both compute the same equations (and pass the same tests against the per-view reference). They
+differ in how they walk memory:
+
+- ``blocked`` runs the block's chains of element-wise passes on L2-sized pixel blocks, so all but the
+  first pass over each block hit the cache. On a CPU with large maps that is the faster path.
+- ``flat`` runs every step on whole tensors with as few operators as the equations need. Each eager
+  operator is one dispatch on the CPU and at least one kernel launch on a GPU, so this is the path for
+  CUDA (and every other device), for small maps on the CPU, and under ``torch.compile``, which fuses
+  the element-wise chains into kernels of its own.
+
+``auto`` (the default) picks ``blocked`` only on the CPU for maps whose aux tensor is over 4 MiB
+(float32). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+from ._errors import FoPASMError
+
+__all__ = ["impl", "get_impl"]
+
+IMPLS = ("auto", "flat", "blocked")
+BLOCKED_MIN_ELEMENTS = 1 << 20  # aux tensors above this many elements take the blocked path on the CPU
+_forced: list[str] = []
+
+
+def _check(name: object, source: str) -> str:
+    if name not in IMPLS:
+        raise FoPASMError(f"{source} must be one of {', '.join(map(repr, IMPLS))}, got {name!r}")
+    return name  # type: ignore[return-value]
+
+
+def get_impl() -> str:
+    """The path asked for now: the innermost :func:`impl`, else ``FOPASM_IMPL``, else ``"auto"``."""
+    if _forced:
+        return _forced[-1]
+    return _check(os.environ.get("FOPASM_IMPL", "auto") or "auto", "the environment variable FOPASM_IMPL")
+
+
+@contextlib.contextmanager
+def impl(name: str) -> Iterator[None]:
+    """Force the FoP-ASM blocks' execution path within a ``with`` block: ``"auto"``, ``"flat"`` or ``"blocked"``.
+
+    Example:
+        >>> import torch, fopasm
+        >>> block = fopasm.FoPASM(16)
+        >>> with fopasm.impl("flat"):
+        ...     out = block(torch.randn(1, 16, 8, 8), torch.randn(1, 2, 16, 8, 8))
+    """
+    _forced.append(_check(name, "impl"))
+    try:
+        yield
+    finally:
+        _forced.pop()
+
+
+def use_blocked(device_type: str, elements: int, compiling: bool) -> bool:
+    """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked."""
+    if compiling:
+        return False
+    choice = get_impl()
+    if choice == "auto":
+        return device_type == "cpu" and elements > BLOCKED_MIN_ELEMENTS
+    return choice == "blocked"

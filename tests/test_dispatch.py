@@ -1,0 +1,103 @@
+"""Execution paths of the FoP-ASM block: how the path is chosen, and the flat path's operator budget.
+
+The budget (issue #17, ``benchmarks/bench_dispatch.py`` prints the full table): one block at MiT-B2's
+stage-1 shape dispatches <= 25 aten operators forward and <= 75 forward + backward on the flat path;
+these tests hold it at the shapes they can afford, with a little slack for other torch versions.
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import fopasm
+from fopasm import FoPASMError
+from fopasm._impl import use_blocked
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+from bench_dispatch import OpCounter, block_counts, build, model_counts  # noqa: E402
+
+
+def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
+    assert use_blocked("cpu", 2**21, False)
+    assert not use_blocked("cpu", 2**19, False)
+    assert not use_blocked("cuda", 2**24, False)
+    assert not use_blocked("meta", 2**24, False)
+    assert not use_blocked("cpu", 2**24, True)
+    with fopasm.impl("blocked"):
+        assert use_blocked("cuda", 16, False) and not use_blocked("cpu", 2**24, True)
+    with fopasm.impl("flat"):
+        assert not use_blocked("cpu", 2**24, False)
+
+
+def test_impl_nests_and_the_environment_variable_is_read(monkeypatch):
+    assert fopasm.get_impl() == "auto"
+    with fopasm.impl("flat"):
+        with fopasm.impl("blocked"):
+            assert fopasm.get_impl() == "blocked"
+        assert fopasm.get_impl() == "flat"
+    monkeypatch.setenv("FOPASM_IMPL", "blocked")
+    assert fopasm.get_impl() == "blocked"
+    monkeypatch.setenv("FOPASM_IMPL", "fast")
+    with pytest.raises(FoPASMError, match="FOPASM_IMPL must be one of 'auto', 'flat', 'blocked', got 'fast'"):
+        fopasm.get_impl()
+    with pytest.raises(FoPASMError, match="impl must be one of"):
+        with fopasm.impl("Flat"):
+            pass
+
+
+def test_the_environment_variable_chooses_the_path_in_a_new_process():
+    """``FOPASM_IMPL=blocked`` runs the blocked Functions on a small map (which auto runs flat)."""
+    code = ("import torch, fopasm, fopasm._ops as ops\n"
+            "calls = []\n"
+            "orig = ops.MarkerHidden.apply\n"
+            "ops.MarkerHidden.apply = lambda *a: calls.append(1) or orig(*a)\n"
+            "fopasm.FoPASM(8)(torch.randn(1, 8, 4, 4), torch.randn(1, 2, 8, 4, 4))\n"
+            "print(len(calls))\n")
+    for impl, calls in (("blocked", "1"), ("auto", "0"), ("flat", "0")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**__import__("os").environ, "FOPASM_IMPL": impl})
+        assert out.stdout.strip() == calls, (impl, out.stdout, out.stderr)
+
+
+@pytest.mark.parametrize("device", ["cpu", "meta"])
+def test_flat_block_operator_budget(device):
+    """<= 25 forward, <= 75 forward + backward, the same at any map size (no pixel-block loops).
+
+    ``meta`` runs the formulation every device but the CPU runs (fused dropout, plain log-sum-exp).
+    """
+    counts = [_counts(64, size, device) for size in ((16, 20), (120, 160))]
+    assert counts[0] == counts[1], counts
+    assert counts[0]["forward"] <= 25 and counts[0]["forward + backward"] <= 75, counts[0]
+
+
+def test_blocked_path_grows_with_the_map_and_the_counter_can_fail():
+    small, large = (block_counts(64, size, 5, "blocked") for size in ((16, 20), (120, 160)))
+    assert large["forward"] > small["forward"] > 25, (small, large)
+
+
+def test_lfx_dispatches_at_most_a_fifth_more_than_cmnext_on_the_flat_path():
+    """Whole models at a small size (MiT-B0 has fewer operators than B2, so its ratio is the larger)."""
+    x, target = torch.randn(1, 5, 3, 64, 64), torch.randint(0, 14, (1, 64, 64))
+    cmnext = model_counts(build("b0", 5, False), x, target, "flat")
+    lfx = model_counts(build("b0", 5, True), x, target, "flat")
+    for key in ("forward", "forward + backward"):
+        assert lfx[key] / cmnext[key] <= 1.2, (key, lfx, cmnext)
+
+
+def _counts(channels, size, device):
+    block = fopasm.FoPASM(channels, device=device).train()
+    with torch.no_grad():
+        block.subspace.gamma.fill_(0.1)
+    center = torch.randn(1, channels, *size, device=device, requires_grad=True)
+    aux = torch.randn(1, 4, channels, *size, device=device, requires_grad=True)
+    with fopasm.impl("flat"):
+        with OpCounter() as fwd:
+            out = block(center, aux)
+        loss = out.center.sum() + out.aux.sum() + out.reg_loss
+        with OpCounter() as bwd:
+            loss.backward()
+    return {"forward": fwd.total, "forward + backward": fwd.total + bwd.total}
