@@ -194,8 +194,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"{args.model} MiT-{args.variant}, {len(train_set.coords)} views, {num_classes} classes, "
               f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(val_set)} val samples; "
               f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
-    task = SegTask(num_classes, args.num_figures, SYN_CLASSES if args.synthetic else URBANLF_CLASSES)
-    result = engine.fit(args, model, train_set, val_set, task, runtime)
+    names = SYN_CLASSES if args.synthetic else URBANLF_CLASSES
+    task = SegTask(num_classes, args.num_figures, names)
+    inference = engine.inference_config("seg", names, "sai", coords=train_set.coords, aux_norm=train_set.aux_norm)
+    result = engine.fit(args, model, train_set, val_set, task, runtime, inference)
     if runtime.is_main:
         print(engine.report(result, ("mIoU", "mAcc", "Acc"), task.chance))
         result["summary"] = engine.write_summary(result, ("mIoU", "mAcc", "Acc"), task.chance, time.time() - started,

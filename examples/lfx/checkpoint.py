@@ -1,18 +1,20 @@
 """Checkpoints that survive a crash and load with ``torch.load(..., weights_only=True)``: atomic writes,
-and the RNG states a resumed run needs to continue exactly."""
+the RNG states a resumed run needs to continue exactly, and what the model takes (:func:`inference_config`),
+which ``predict_lfx.py`` reads."""
 
 from __future__ import annotations
 
 import math
 import os
 import random
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["atomic_save", "load_checkpoint"]
+__all__ = ["atomic_save", "inference_config", "load_checkpoint"]
 
 
 def atomic_save(obj: dict[str, Any], path: Path) -> None:
@@ -73,6 +75,42 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}; train first or pass --resume PATH to an existing last.pt")
     return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def inference_config(
+    task: str,
+    class_names: Sequence[str],
+    representation: str,
+    *,
+    coords: Sequence[tuple[int, int]] | None = None,
+    angular: tuple[int, int] = (9, 9),
+    slices: Sequence[int] | None = None,
+    input_size: Sequence[int] | None = None,
+    mean: Sequence[float] = (0.485, 0.456, 0.406),
+    std: Sequence[float] = (0.229, 0.224, 0.225),
+    aux_norm: str = "imagenet",
+) -> dict[str, Any]:
+    """What a trained model takes, stored as ``config["inference"]`` of its checkpoints.
+
+    Args:
+        task: ``"seg"`` or ``"sod"``.
+        class_names: the classes in the model's output order (SOD: one, the salient object).
+        representation: ``"sai"`` (views ``coords``, 0-based ``(u, v)`` on ``angular``, center first) or
+            ``"fs"`` (the all-in-focus image, then the focal ``slices``).
+        input_size: ``(H, W)`` the views are resized to (SOD, as ``DUTLFV2(size=...)``); None: the
+            native size (segmentation, as UrbanLF is evaluated).
+        mean, std, aux_norm: the normalisation of views in [0, 1] (``lfx.data.normalize_views``):
+            ``(x - mean) / std`` on every view (``"imagenet"``) or on the center only (``"unit"``).
+    """
+    return {
+        "task": task, "num_classes": len(class_names), "class_names": list(class_names),
+        "representation": representation, "angular": list(angular),
+        "coords": [list(c) for c in coords] if coords is not None else None,
+        "slices": list(slices) if slices is not None else None,
+        "input_size": list(input_size) if input_size is not None else None,
+        "normalization": {"scale": "stored bit depth to [0, 1]", "mean": list(mean), "std": list(std),
+                          "aux_norm": aux_norm},
+    }
 
 
 def _jsonable(value: Any) -> Any:

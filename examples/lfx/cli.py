@@ -15,11 +15,13 @@ from typing import Any, NoReturn
 
 from fopasm import FoPASMError
 
+from .errors import NonFiniteLossError
+
 __all__ = ["ArgumentParser", "EXIT_USAGE", "add_common_args", "check_args", "run_main"]
 
 EXIT_USAGE = 2
-#: What a user can cause and fix: bad values, missing or unreadable files (a diverged run is added below).
-USER_ERRORS: tuple[type[BaseException], ...] = (FoPASMError, ValueError, OSError)
+#: What a user can cause and fix: bad values, missing or unreadable files, a diverged run.
+USER_ERRORS: tuple[type[BaseException], ...] = (FoPASMError, ValueError, OSError, NonFiniteLossError)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -43,26 +45,25 @@ def run_main(main: Callable[[Sequence[str] | None], Any], argv: Sequence[str] | 
     among the arguments; anything else (a bug) keeps its traceback. Ctrl-C exits 130 with one line.
 
     Returns:
-        The exit status: 0, 2 (a user error) or 130 (interrupted).
+        The exit status: ``main``'s own when it returns an int (e.g. 1: some inputs skipped), else 0;
+        2 (a user error) or 130 (interrupted).
     """
-    from .engine import NonFiniteLossError  # engine imports this module
-
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     try:
-        main(argv)
+        status = main(argv)
     except KeyboardInterrupt:
         if debug:
             raise
         print("error: interrupted; the last finished epoch is in <out>/last.pt (continue with --resume)",
               file=sys.stderr)
         return 130
-    except (*USER_ERRORS, NonFiniteLossError) as err:
+    except USER_ERRORS as err:
         if debug:
             raise
         print(f"error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
-    return 0
+    return status if isinstance(status, int) else 0
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:

@@ -14,11 +14,8 @@ A script supplies a :class:`Task` (loss, evaluation, figures) and calls :func:`f
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
-import os
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,8 +28,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from .checkpoint import _jsonable, _rng_state, _set_rng_state, atomic_save, load_checkpoint
+from .checkpoint import _jsonable, _rng_state, _set_rng_state, atomic_save, inference_config, load_checkpoint
 from .cli import add_common_args, check_args
+from .errors import NonFiniteLossError
 from .figures import (
     read_metrics,
     save_curves_figure,
@@ -40,13 +38,14 @@ from .figures import (
     save_prediction_figure,
     view_difference,
 )
+from .gradlog import GradientLog
 from .optim import _PolyFactor, build_optimizer, warmup_poly
 from .outputs import _scalars, figure_view, format_metrics, report, tag_title, write_summary
 from .runtime import ResumableSampler, Runtime, ShardSampler, setup_runtime
-from .synthetic import RENDER_VERSION
+from .synthetic_cache import scene_tag, synthetic_root
 
-# The scripts' helpers live in small modules (cli, runtime, optim, checkpoint, outputs); they are
-# re-exported here so ``from lfx import engine`` reaches all of them.
+# The scripts' helpers live in small modules (cli, runtime, optim, checkpoint, outputs, gradlog,
+# synthetic_cache); they are re-exported here so ``from lfx import engine`` reaches all of them.
 __all__ = [
     "NonFiniteLossError",
     "ResumableSampler",
@@ -62,6 +61,7 @@ __all__ = [
     "figure_view",
     "fit",
     "format_metrics",
+    "inference_config",
     "load_checkpoint",
     "report",
     "scene_tag",
@@ -78,10 +78,6 @@ RUN_KEYS = (
     "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
     "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext", "gamma_warmup",
 )
-
-
-class NonFiniteLossError(RuntimeError):
-    """The loss became NaN or inf; the message names the step and epoch. Nothing was saved over ``last.pt``."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -182,6 +178,7 @@ def fit(
     val_set: Dataset,
     task: Task,
     runtime: Runtime,
+    inference: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` on ``train_set``, evaluating on ``val_set``; the whole run of a script.
 
@@ -192,6 +189,8 @@ def fit(
         train_set, val_set: datasets of dicts with ``views (S, 3, H, W)`` and the task's targets.
         task: the loss, evaluation and figures.
         runtime: from :func:`setup_runtime`.
+        inference: what the model takes (:func:`inference_config`), stored in the checkpoints' config
+            under ``"inference"`` for ``predict_lfx.py``; not compared on ``--resume``.
 
     Returns:
         ``{"metrics": last evaluation, "best": best monitored value, "step": steps done, "out": folder,
@@ -233,11 +232,13 @@ def fit(
     scaler = torch.amp.GradScaler(runtime.device.type, enabled=runtime.amp_dtype == torch.float16)
     state = TrainState()
     config = _run_config(args, runtime)
+    if inference is not None:
+        config["inference"] = inference
 
     if args.resume:
         path = out / "last.pt" if args.resume == "auto" else Path(args.resume)
         ckpt = load_checkpoint(path, runtime.device)
-        _check_resume_config(ckpt["config"], config, path)
+        _check_resume_config(ckpt["config"], _run_config(args, runtime), path)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -335,52 +336,6 @@ def fit(
             "figures": figures, "record": record}
 
 
-class GradientLog:
-    """Per-epoch means of the gradient norms that explain gamma's dynamics.
-
-    ``summary()`` gives ``grad_norm`` (all parameters), ``fopasm_grad_norm`` (per stage: the FoP-ASM
-    block's parameters other than gamma; with gamma = 0 they get no gradient at all) and ``gamma_grad``
-    (per stage: |dL/d gamma|), unscaled by the AMP loss scale, measured before any clipping; stages
-    without a block give None; only ``grad_norm`` for a model without ``fopasm`` blocks.
-    """
-
-    def __init__(self, model: nn.Module) -> None:
-        blocks = getattr(model, "fopasm", None)
-        self.params = [p for p in model.parameters() if p.requires_grad]
-        self.blocks = {int(k): b for k, b in blocks.items()} if isinstance(blocks, nn.ModuleDict) else {}
-        # sums kept on the device in float64 and read once per epoch: no host sync per step
-        device = self.params[0].device if self.params else torch.device("cpu")
-        self.keys = ["grad_norm", *(f"{k}.{i}" for i in self.blocks for k in ("block", "gamma"))]
-        self.sums = torch.zeros(len(self.keys), dtype=torch.float64, device=device)
-        self.n = 0
-
-    @staticmethod
-    def _norm(params: Sequence[nn.Parameter]) -> Tensor:
-        norms = [p.grad.detach().double().norm() for p in params if p.grad is not None]
-        return torch.linalg.vector_norm(torch.stack(norms)) if norms else torch.zeros((), dtype=torch.float64)
-
-    def add(self, scale: float) -> None:
-        """Record this step's gradients (call after ``backward``; ``scale`` is the AMP loss scale)."""
-        self.n += 1
-        values = [self._norm(self.params)]
-        for block in self.blocks.values():
-            gamma = block.gamma
-            values.append(self._norm([p for p in block.parameters() if p is not gamma]))
-            values.append(gamma.grad.detach().double().abs() if gamma.grad is not None
-                          else torch.zeros((), dtype=torch.float64))
-        self.sums += torch.stack([v.to(self.sums.device) for v in values]) / scale
-
-    def summary(self) -> dict[str, Any]:
-        if self.n == 0:
-            return {}
-        mean = dict(zip(self.keys, (self.sums / self.n).tolist()))
-        if not self.blocks:
-            return {"grad_norm": mean["grad_norm"]}
-        return {"grad_norm": mean["grad_norm"],
-                **{key: [mean[f"{part}.{i}"] if i in self.blocks else None for i in range(4)]
-                   for key, part in (("fopasm_grad_norm", "block"), ("gamma_grad", "gamma"))}}
-
-
 def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtime: Runtime) -> None:
     bad = (~torch.isfinite(loss.detach())).to(torch.float32).reshape(1)
     if runtime.distributed:  # every rank must stop together, or the others hang in the next all-reduce
@@ -424,44 +379,3 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
                      center_only=args.model == "center", bug_compat=released,
                      camera_norm_eps=1e-5 if released else None,
                      pretrained=None if args.pretrained is None else str(args.pretrained), **options)
-
-
-def synthetic_root(args: argparse.Namespace, runtime: Runtime, layout: str, splits: dict[str, int],
-                   size: tuple[int, int], writer: Any, tag: str = "") -> Path:
-    """A rendered synthetic set, cached under ``--data-cache`` (default ``<out>/../data``) by its parameters.
-
-    Rank 0 renders into a temporary folder and renames it into place, so an interrupted render is never
-    mistaken for a finished one; the other ranks wait at a barrier.
-
-    Args:
-        layout: ``"urbanlf"`` or ``"dutlf"``, part of the cache key.
-        splits: samples per split.
-        size: ``(H, W)`` of the views.
-        writer: ``lfx.synthetic.write_urbanlf`` or ``write_dutlf``, called as ``writer(root, splits, size, seed)``.
-        tag: the writer's other settings (e.g. ``"types2"``), part of the cache key with the renderer's
-            ``RENDER_VERSION``, so a changed setting never reuses a stale set.
-
-    Returns:
-        The dataset root.
-    """
-    cache = Path(args.data_cache) if args.data_cache else Path(args.out).resolve().parent / "data"
-    counts = "-".join(f"{k}{v}" for k, v in splits.items())
-    extra = f"-{tag}" if tag else ""
-    root = cache / f"{layout}-syn-v{RENDER_VERSION}-{size[0]}x{size[1]}-{counts}{extra}-seed{args.data_seed}"
-    if runtime.is_main and not root.is_dir():
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = cache / f".{root.name}.{os.getpid()}.tmp"
-        t0 = time.time()
-        print(f"rendering a synthetic {layout} set ({counts}, {size[0]}x{size[1]}) to {root} ...", flush=True)
-        writer(tmp, splits, size, args.data_seed)
-        os.replace(tmp, root)
-        print(f"rendered in {time.time() - t0:.1f} s", flush=True)
-    runtime.barrier()
-    return root
-
-
-def scene_tag(scene: dict[str, Any]) -> str:
-    """A short, stable cache-key part for a synthetic scene's settings (a hash of their repr)."""
-    return "s" + hashlib.sha1(repr(sorted(scene.items())).encode()).hexdigest()[:8]
-
-

@@ -14,6 +14,24 @@ Conventions (used by every function here and by the loaders in ``examples/lfx``)
   point into focus (all views agree on it).
 * A list of views, as the models consume it, is ``views: (..., S, C, H, W)`` with ``coords`` the 0-based
   ``(u, v)`` of each slot, the center first.
+
+Against the benchmarks:
+
+* Orientation. UrbanLF's ``u_v.png`` is view ``(u - 1, v - 1)`` (u the row from the top, v the column
+  from the left, ``5_5`` the center); DUTLF-V2's 9x9 mosaic (``*_array``) holds view ``(u, v)`` in the
+  tile at row ``u``, column ``v``; the HCI 4D benchmark's ``input_CamNNN.png`` is view
+  ``divmod(NNN, 9)``, row-major from the top-left camera (``Cam040`` the center). All three index the
+  aperture as ``(row, column)`` the way this module does; the loaders in ``examples/lfx/data`` and the
+  readers of ``examples/predict_lfx.py`` keep that order and flip nothing.
+* Sign. HCI's published disparity counts nearer points positive: a point of HCI disparity ``d_HCI``
+  moves left in the views to the right and up in the views below, so it has ``d = -d_HCI`` here and
+  ``refocus`` brings it into focus at ``alpha = -d_HCI``. On the HCI 4D scenes, depth from
+  photo-consistency with ``refocus`` recovers the ground truth at ``alpha = -d_HCI`` with a median error
+  of 0.05 px: a figure measured by whoever filed the project's issue 16 on the HCI scenes, not rerun
+  here (the data cannot be downloaded on this project's machines); ``tests/test_lfio.py`` checks the
+  sign on a light field rendered with HCI's camera geometry. UrbanLF-Syn's disparity maps and DUTLF-V2's
+  views were not checked for their sign. ``lfx.synthetic`` renders its scenes in this module's terms
+  with nearer layers at larger ``d`` (HCI's sign mirrored; in those scenes only consistency matters).
 """
 
 from __future__ import annotations

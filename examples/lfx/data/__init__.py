@@ -18,6 +18,14 @@ Samples are dicts: ``views`` (S, 3, H, W) float32, center first; ``label`` (H, W
 ``mask`` (H, W) float32 in {0, 1} (DUTLF-V2); ``representation`` ``"sai"`` or ``"fs"``; ``name``; and
 ``coords`` (0-based (u, v) per view, SAI) or ``slices`` (focal slice indices, FS).
 
+Geometry (``fopasm.lightfield``'s conventions): ``u`` is the row of the view on the aperture (from the
+top), ``v`` its column (from the left), 0-based: UrbanLF's ``u_v.png`` is view ``(u - 1, v - 1)``, the
+DUTLF-V2 mosaic's tile at row ``u``, column ``v`` is view ``(u, v)``, the order HCI's row-major
+``input_CamNNN.png`` has too; nothing is flipped on reading. Disparity ``d`` is the shift per view step
+(a point at ``(y, x)`` in the center view is at ``(y + d (u - u_c), x + d (v - v_c))`` in view
+``(u, v)``); HCI's published disparity, nearer points positive, is ``-d``. The datasets' own disparity
+signs were not checked here.
+
 One file per part: ``common`` (constants, image readers, augmentation, normalisation), ``urbanlf``,
 ``dutlf`` and ``verify``. Check a downloaded root with ``python -m lfx.data verify <root>`` (run from
 ``examples/``).

@@ -5,6 +5,9 @@
     <root>/Train/train_focals/<name>.mat  # key 'img': H x W x 36 uint8, slice k in channels 3k..3k+2
     <root>/Train/train_array/<name>.jpg   # 9x9 mosaic: view (u, v) is the tile at row u, column v
     <root>/Test/test_{images,masks,focals,array}/...
+
+The mosaic's tile at row ``u``, column ``v`` is view ``(u, v)`` in ``fopasm.lightfield``'s (row, column)
+order, nothing flipped (geometry: ``lfx.data``).
 """
 
 from __future__ import annotations

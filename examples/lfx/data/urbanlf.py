@@ -3,6 +3,9 @@
     <root>/<split>/Image<k>/<u>_<v>.png   # u, v in 1..9 (u = row, v = column), 5_5.png = center
     <root>/<split>/Image<k>/label.npy     # UrbanLF-Real: center label, ids 1..14, 0 = unlabelled
     <root>/<split>/Image<k>/5_5_label.npy # UrbanLF-Syn: the same for the center (other u_v_label.npy unused)
+
+``u_v.png`` is view ``(u - 1, v - 1)`` in ``fopasm.lightfield``'s (row, column) order, nothing flipped
+(geometry: ``lfx.data``).
 """
 
 from __future__ import annotations
