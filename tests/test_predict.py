@@ -224,7 +224,15 @@ def _nothing(tmp: Path) -> tuple[Path, str]:
     return tmp / "empty", r"empty: no light field found, expected a folder of views"
 
 
-@pytest.mark.parametrize("make", [_corrupt_view, _missing_view, _bad_mosaic, _focal_for_sai, _too_small, _nothing])
+def _two_readings(tmp: Path) -> tuple[Path, str]:
+    folder = write_grid(tmp / "lf", lambda u, v: f"view_{u}_{v}.png", (3, 3))
+    for p in list(folder.iterdir()):
+        (folder / p.name.replace("view", "depth")).write_bytes(p.read_bytes())
+    return folder, r"lf: the file names admit 2 readings: .*; pick one with --names"
+
+
+@pytest.mark.parametrize("make", [_corrupt_view, _missing_view, _bad_mosaic, _focal_for_sai, _too_small, _nothing,
+                                  _two_readings])
 def test_bad_inputs_give_one_line_naming_the_file(tmp_path, checkpoints, capsys, make):
     path, match = make(tmp_path)
     code = predict_lfx.main(["--checkpoint", str(checkpoints["seg"]), "--input", str(path), "--out", str(tmp_path / "o")])
@@ -243,6 +251,11 @@ def test_focal_stack_without_all_in_focus_and_forced_layout(tmp_path, checkpoint
     assert predict_lfx.main([*args, "--layout", "hci"]) == 2  # 000_000.png is not HCI's naming
     assert "zero: no file named as input_Cam{i}.png (found 000_000.png" in capsys.readouterr().err
     assert predict_lfx.main([*args, "--layout", "rowcol"]) == 0
+    scenes = tmp_path / "scenes"  # a forced naming applies to the light fields in a folder of them
+    write_grid(scenes / "a", lambda u, v: f"v{u}x{v}.png")
+    write_grid(scenes / "b", lambda u, v: f"v{u}x{v}.png")
+    assert predict_lfx.main([*args[:2], "--input", str(scenes), "--out", str(tmp_path / "o2"), "--names", "v{u}x{v}.png"]) == 0
+    assert sorted(p.name for p in (tmp_path / "o2").glob("*.png")) == ["a.png", "b.png"]
 
 
 def test_command_line_error_is_one_line_exit_2_and_debug_shows_the_traceback(tmp_path, checkpoints):

@@ -114,9 +114,10 @@ def _pick(names: list[str], key: str | None, path: Path) -> str:
         if key not in names:
             raise InputError(f"{path}: no array '{key}' (--key), found {names}")
         return key
-    for k in KEYS:
-        if k in names:
-            return k
+    for k in KEYS:  # at the root or in a group
+        found = [n for n in names if n == k or n.endswith(f"/{k}")]
+        if len(found) == 1:
+            return found[0]
     if len(names) == 1:
         return names[0]
     raise InputError(f"{path}: no array named {', '.join(KEYS)} among {names}; name it with --key NAME")

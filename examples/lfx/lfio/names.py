@@ -149,13 +149,13 @@ def detect_views(folder: Path, options: ReadOptions = ReadOptions()) -> Reading 
 
     Raises:
         InputError: names with two readings (the message lists both and the flag that picks one); a
-            one-field series that needs ``--grid``; a forced pattern no file matches.
+            one-field series that needs ``--grid``; images none of which a forced pattern matches.
     """
     if options.layout == "files" or DUTLF_PART.match(folder.name):
         return None
     pattern = options.names or LAYOUTS.get(options.layout)
-    if pattern is not None:
-        return read_names(folder, pattern, options.grid)
+    if pattern is not None:  # a folder without images (of folders, say) is no view folder; one with others is an error
+        return read_names(folder, pattern, options.grid) if _images(folder) else None
     groups: dict[tuple[str, ...], list[tuple[Path, list[str]]]] = {}
     for path in _images(folder):
         parts = _FIELD.split(path.name)
