@@ -69,9 +69,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 
 from lfx import engine
 from lfx.cli import USER_ERRORS, ArgumentParser, run_main
-from lfx.data import ANGULAR, dutlf_view_set, focal_indices, resize_views
+from lfx.data import ANGULAR, dutlf_view_set, focal_indices, normalize_views, resize_views
 from lfx.figures import label_colours
-from lfx.lfio import LAYOUTS, InputError, Item, ReadOptions, Spec, detect_views, find_inputs, read_input
+from lfx.lfio import LAYOUTS, InputError, Item, ReadOptions, Spec, detect_views, find_inputs, first_line, read_input
 from lfx.metrics import prepare_sod_prediction
 
 from fopasm import FoPASMError
@@ -129,7 +129,7 @@ def load_model(path: Path, device: torch.device) -> tuple[nn.Module, Spec]:
     try:
         ckpt = engine.load_checkpoint(path)
     except Exception as err:  # unpickling errors have many types; all mean "not a usable checkpoint"
-        raise InputError(f"{path}: unreadable checkpoint ({str(err).splitlines()[0]})") from None
+        raise InputError(f"{path}: unreadable checkpoint ({first_line(err)})") from None
     if not isinstance(ckpt, dict) or not {"model", "config"} <= set(ckpt):
         raise InputError(f"{path}: not a training checkpoint, expected a dict with 'model' and 'config'")
     cfg, state = ckpt["config"], ckpt["model"]
@@ -153,15 +153,6 @@ def load_model(path: Path, device: torch.device) -> tuple[nn.Module, Spec]:
 # ----------------------------------------------------------------------------- predicting
 
 
-def normalize(views: Tensor, spec: Spec) -> Tensor:
-    """Views ``(S, 3, H, W)`` in [0, 1] standardised as the checkpoint's loaders did."""
-    mean = torch.tensor(spec.mean).view(3, 1, 1)
-    std = torch.tensor(spec.std).view(3, 1, 1)
-    if spec.aux_norm == "imagenet":
-        return (views - mean) / std
-    return torch.cat([(views[:1] - mean) / std, views[1:]])
-
-
 @torch.no_grad()
 def predict(model: nn.Module, spec: Spec, views: Tensor, device: torch.device) -> np.ndarray:
     """The label map (uint8 class indices) or saliency map (uint8 0..255) at the views' native size.
@@ -172,7 +163,8 @@ def predict(model: nn.Module, spec: Spec, views: Tensor, device: torch.device) -
     x = views.float()
     if spec.size is not None and spec.size != hw:
         x = resize_views(x, spec.size)
-    logits = model(normalize(x, spec)[None].to(device)).logits.float()
+    x = normalize_views(x, spec.aux_norm, spec.mean, spec.std)  # as the checkpoint's loaders did
+    logits = model(x[None].to(device)).logits.float()
     if spec.task == "sod":
         return prepare_sod_prediction(logits, hw, as_uint8=True).cpu().numpy()
     return logits[0].argmax(0).to(torch.uint8).cpu().numpy()

@@ -117,7 +117,8 @@ def write_h5(path: Path, name: str, array: np.ndarray) -> None:
 LF16W = np.concatenate([LF.astype(np.uint16) * 257, np.full((*LF.shape[:4], 1), 65535, np.uint16)], axis=-1)
 ARRAYS = {  # form -> (file name, writer, options, exact)
     "h5 LF uvhwc uint8": ("lf.h5", lambda p: write_h5(p, "LF", LF), {}, True),
-    "hdf5 light_field uvchw float": ("lf.hdf5", lambda p: write_h5(p, "light_field", LF.transpose(0, 1, 4, 2, 3) / np.float32(255)), {}, True),
+    "hdf5 light_field uvchw float": (
+        "lf.hdf5", lambda p: write_h5(p, "light_field", LF.transpose(0, 1, 4, 2, 3) / np.float32(255)), {}, True),
     "mat v5 toolbox uint16 + weight": ("lf.mat", lambda p: scipy.io.savemat(p, {"LF": LF16W}), {}, False),
     "mat v7.3 lf uint8": ("lf73.mat", lambda p: write_mat73(p, "lf", LF), {}, True),
     "npy hwuvc float 0-255": ("lf.npy", lambda p: np.save(p, LF.transpose(2, 3, 0, 1, 4).astype(np.float64)), {}, True),
@@ -212,7 +213,8 @@ def test_hci_disparity_is_refocus_alpha_negated(tmp_path):
                 # in the center view projects to (y - d (u - 4), x - d (v - 4)) in it (pinhole, shifted sensor)
                 grid = torch.stack([(xs + d * (v - 4)) / (size - 1) * 2 - 1, (ys + d * (u - 4)) / (size - 1) * 2 - 1], -1)
                 view = torch.nn.functional.grid_sample(tex[None], grid[None], align_corners=True, padding_mode="border")[0]
-                Image.fromarray((view.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(folder / f"input_Cam{9 * u + v:03d}.png")
+                pixels = (view.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                Image.fromarray(pixels).save(folder / f"input_Cam{9 * u + v:03d}.png")
         spec = Spec("seg", "sai", 2, view_set("lf80"), None, None)
         (item,) = find_inputs(folder, spec)
         views = read_input(item, spec)

@@ -254,7 +254,8 @@ def test_focal_stack_without_all_in_focus_and_forced_layout(tmp_path, checkpoint
     scenes = tmp_path / "scenes"  # a forced naming applies to the light fields in a folder of them
     write_grid(scenes / "a", lambda u, v: f"v{u}x{v}.png")
     write_grid(scenes / "b", lambda u, v: f"v{u}x{v}.png")
-    assert predict_lfx.main([*args[:2], "--input", str(scenes), "--out", str(tmp_path / "o2"), "--names", "v{u}x{v}.png"]) == 0
+    assert predict_lfx.main([*args[:2], "--input", str(scenes), "--out", str(tmp_path / "o2"),
+                             "--names", "v{u}x{v}.png"]) == 0
     assert sorted(p.name for p in (tmp_path / "o2").glob("*.png")) == ["a.png", "b.png"]
 
 
@@ -329,7 +330,7 @@ def write_forms(root: Path) -> dict[str, bool]:
             forms[f"array{k}/{Path(name).stem}"] = exact
     lf16 = test_lfio.LF.astype(np.uint16) * 257
     test_lfio.save_views(root / "png16", lambda i, j, u, v: f"{u}_{v}.png", lf=lf16, save=test_lfio.save_png16)
-    test_lfio.save_views(root / "tif16", lambda i, j, u, v: f"{u}_{v}.tif", lf=lf16, save=lambda p, a: tifffile.imwrite(p, a))
+    test_lfio.save_views(root / "tif16", lambda i, j, u, v: f"{u}_{v}.tif", lf=lf16, save=tifffile.imwrite)
     test_lfio.save_views(root / "gray", lambda i, j, u, v: f"{u}_{v}.png", lf=test_lfio.LF[..., 0])
     mosaic = test_lfio.LF.transpose(0, 2, 1, 3, 4).reshape(9 * test_lfio.H, 9 * test_lfio.W, 3)
     Image.fromarray(mosaic).save(root / "mosaic.png")

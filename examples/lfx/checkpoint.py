@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .data.common import IMAGENET_MEAN, IMAGENET_STD
+
 __all__ = ["atomic_save", "inference_config", "load_checkpoint"]
 
 
@@ -86,8 +88,8 @@ def inference_config(
     angular: tuple[int, int] = (9, 9),
     slices: Sequence[int] | None = None,
     input_size: Sequence[int] | None = None,
-    mean: Sequence[float] = (0.485, 0.456, 0.406),
-    std: Sequence[float] = (0.229, 0.224, 0.225),
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
     aux_norm: str = "imagenet",
 ) -> dict[str, Any]:
     """What a trained model takes, stored as ``config["inference"]`` of its checkpoints.

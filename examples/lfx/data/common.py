@@ -164,12 +164,13 @@ def read_views(paths: Sequence[str | Path]) -> Tensor:
     return torch.stack(imgs)
 
 
-def normalize_views(views: Tensor, aux_norm: str = "imagenet") -> Tensor:
-    """Standardise ``views (S, 3, H, W)`` in [0, 1] as the loaders do: ImageNet statistics on the center
-    (view 0); on the others too (``"imagenet"``) or left in [0, 1] (``"unit"``, CMNeXt's handling of
-    auxiliary views)."""
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+def normalize_views(views: Tensor, aux_norm: str = "imagenet", mean: Sequence[float] = IMAGENET_MEAN,
+                    std: Sequence[float] = IMAGENET_STD) -> Tensor:
+    """Standardise ``views (S, 3, H, W)`` in [0, 1] as the loaders do: ``(x - mean) / std`` (ImageNet
+    statistics) on the center (view 0); on the others too (``"imagenet"``) or left in [0, 1] (``"unit"``,
+    CMNeXt's handling of auxiliary views)."""
+    mean = torch.tensor(mean, dtype=views.dtype).view(3, 1, 1)
+    std = torch.tensor(std, dtype=views.dtype).view(3, 1, 1)
     if aux_norm == "imagenet":
         return (views - mean) / std
     return torch.cat([(views[:1] - mean) / std, views[1:]])

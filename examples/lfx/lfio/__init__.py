@@ -20,7 +20,7 @@ from .find import Item, find_inputs, read_input
 from .grids import Grid, grid_center, take_views
 from .images import IMAGE_EXTS, lenslet_views, mosaic_views, read_image
 from .names import LAYOUTS, Reading, detect_views, read_names
-from .spec import InputError, ReadOptions, Spec
+from .spec import InputError, ReadOptions, Spec, first_line
 
 __all__ = [
     "ARRAY_EXTS",
@@ -37,6 +37,7 @@ __all__ = [
     "detect_axes",
     "detect_views",
     "find_inputs",
+    "first_line",
     "grid_center",
     "lenslet_views",
     "mosaic_views",

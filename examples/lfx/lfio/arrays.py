@@ -8,8 +8,8 @@ codes) and ``(H, W, U, V, C)``, each also without ``C`` (grayscale): the angular
 equal sizes of at most 32, smaller than the spatial ones; ``--axes uvhwc`` (any order of the letters
 ``u v h w c``, ``c`` optional) states it. MATLAB v7.3 files are HDF5 holding the array with its axes
 reversed (column-major); they are read back in MATLAB's order. Values: uint8 ``/255``, uint16
-``/65535``, float in [0, 1] as they are or in 0-255 ``/255`` (told by the center view's largest value). A 4th channel is dropped (the Light
-Field Toolbox's weight channel), one channel replicated to RGB. Views are read one at a time from HDF5
+``/65535``, float in [0, 1] as they are or in 0-255 ``/255`` (told by the center view's largest
+value). A 4th channel is dropped (the Light Field Toolbox's weight channel), one channel replicated to RGB. Views are read one at a time from HDF5
 files, so a large light field is never loaded whole.
 """
 
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .spec import InputError
+from .spec import InputError, first_line
 
 __all__ = ["ARRAY_EXTS", "KEYS", "ArrayLightField", "detect_axes", "open_array"]
 
@@ -168,7 +168,7 @@ def open_array(path: Path, key: str | None = None, axes: str | None = None) -> t
     except Exception as err:  # numpy, scipy and h5py raise many types; all mean "not a readable array file"
         if handle is not None:
             handle.close()
-        raise InputError(f"{path}: unreadable {suffix} file ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+        raise InputError(f"{path}: unreadable {suffix} file ({first_line(err)})") from None
     shape = tuple(array.shape[::-1] if reversed_axes else array.shape)
     try:
         order = _check_axes(axes, len(shape), path) if axes else detect_axes(shape, path)

@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 from torch import Tensor
 
-from .spec import InputError
+from .spec import InputError, first_line
 
 __all__ = ["IMAGE_EXTS", "lenslet_views", "mosaic_views", "read_image"]
 
@@ -91,7 +91,7 @@ def read_image(path: str | Path) -> Tensor:
     except InputError:
         raise
     except Exception as err:  # each decoder has its own error types; all mean "not a readable image"
-        raise InputError(f"{path}: unreadable image ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+        raise InputError(f"{path}: unreadable image ({first_line(err)})") from None
     return torch.from_numpy(np.ascontiguousarray(_rgb(_to_unit(arr, path), path))).permute(2, 0, 1)
 
 

@@ -168,7 +168,7 @@ def detect_views(folder: Path, options: ReadOptions = ReadOptions()) -> Reading 
         files, fields = [m[0] for m in members], [m[1] for m in members]
         found = _group_readings(texts, files, fields, options.grid, folder)
         if not found and options.grid is None:
-            _check_series(folder, texts, files, fields)
+            _check_series(folder, files, fields)
         readings += found
     if len(readings) > 1:
         listed = "; ".join(r.describe() for r in readings)
@@ -178,7 +178,7 @@ def detect_views(folder: Path, options: ReadOptions = ReadOptions()) -> Reading 
     return readings[0] if readings else None
 
 
-def _check_series(folder: Path, texts: tuple[str, ...], files: list[Path], fields: list[list[str]]) -> None:
+def _check_series(folder: Path, files: list[Path], fields: list[list[str]]) -> None:
     """A densely numbered series of images that does not span a square: views of a grid the
     names do not give, or separate light fields; ask rather than guess."""
     n = len(files)

@@ -5,11 +5,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["InputError", "ReadOptions", "Spec"]
+from ..data.common import IMAGENET_MEAN, IMAGENET_STD
+
+__all__ = ["InputError", "ReadOptions", "Spec", "first_line"]
 
 
 class InputError(ValueError):
     """An input or checkpoint that cannot be used; the message names the file and what was expected."""
+
+
+def first_line(err: BaseException) -> str:
+    """The first line of a library's error message (or its type's name), to quote in one of ours."""
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 @dataclass
@@ -28,8 +36,8 @@ class Spec:
     size: tuple[int, int] | None  # the size views are resized to (SOD); None: native (segmentation)
     class_names: list[str] | None = None
     angular: tuple[int, int] = (9, 9)
-    mean: tuple[float, ...] = (0.485, 0.456, 0.406)
-    std: tuple[float, ...] = (0.229, 0.224, 0.225)
+    mean: tuple[float, ...] = IMAGENET_MEAN
+    std: tuple[float, ...] = IMAGENET_STD
     aux_norm: str = "imagenet"  # "imagenet": every view standardised; "unit": the center only
 
     @property
