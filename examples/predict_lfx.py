@@ -15,8 +15,8 @@ Inputs (``--input``: one light field, or a folder of them, searched recursively)
   two integer fields that vary, any zero padding, any base. Two fields are (row, column), counted from
   their smallest value (``1_1.png`` .. ``9_9.png``, ``view_01_01.png``, ``2067_01_01.png``, the 3x3 crop
   ``09_08.png`` .. ``11_10.png``); other fields may be constant or unique per file (Stanford's
-  ``out_RR_CC_<x>_<y>_.png``). One field is a flat row-major index over a square grid (``input_Cam000`` ..
-  ``input_Cam080``, ``image_040``) or over ``--grid U V``. Names with two readings are an error listing
+  ``out_RR_CC_<x>_<y>_.png``). One field is a flat row-major index over a square grid of 3x3 or more
+  (``input_Cam000`` .. ``input_Cam080``, ``image_040``) or over ``--grid U V``. Names with two readings are an error listing
   both; ``--names PATTERN`` picks one (``{u}``, ``{v}``: row, column; ``{i}``: flat index; ``*``: any other
   field), ``--layout urbanlf|hci|rowcol`` forces a known naming, ``--layout files`` reads every image of
   the folder as a light field of its own;

@@ -257,6 +257,14 @@ def test_focal_stack_without_all_in_focus_and_forced_layout(tmp_path, checkpoint
     assert predict_lfx.main([*args[:2], "--input", str(scenes), "--out", str(tmp_path / "o2"),
                              "--names", "v{u}x{v}.png"]) == 0
     assert sorted(p.name for p in (tmp_path / "o2").glob("*.png")) == ["a.png", "b.png"]
+    lfs = tmp_path / "lfs"  # numbered mosaics: a series that spans no square grid of views
+    for k in range(1, 5):
+        write_mosaic(lfs / f"lf{k}.png")
+    args = [*args[:2], "--input", str(lfs), "--out", str(tmp_path / "o3")]
+    assert predict_lfx.main(args) == 2
+    assert "4 numbered images (lf1.png .. lf4.png) do not span a square grid of 3x3" in capsys.readouterr().err
+    assert predict_lfx.main([*args, "--layout", "files"]) == 0
+    assert sorted(p.name for p in (tmp_path / "o3").glob("*.png")) == [f"lf{k}.png" for k in range(1, 5)]
 
 
 def test_command_line_error_is_one_line_exit_2_and_debug_shows_the_traceback(tmp_path, checkpoints):

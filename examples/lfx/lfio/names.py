@@ -10,8 +10,8 @@ value per file) or *repeating*. A group reads as
   each counted from its smallest value (``09_08.png`` of a 3x3 crop of a 17x17 grid is row 1, column 0);
   other fields must be constant or unique (Stanford gantry's camera positions);
 - a **flat row-major index** when no field repeats and one unique field covers most of its range:
-  over a square grid (``input_Cam000`` .. ``input_Cam080``: 9x9, views may be missing), or over the grid
-  ``--grid U V`` states.
+  over a square grid of 3x3 or more (``input_Cam000`` .. ``input_Cam080``: 9x9, views may be missing), or
+  over the grid ``--grid U V`` states.
 
 Every reading is written as a pattern (``view_{u}_{v}.png``, ``input_Cam{i}.png``, ``out_{u}_{v}_*_*_.png``)
 that ``--names`` takes to pick it; two readings in one folder are an error listing both.
@@ -86,9 +86,9 @@ def _grid_reading(pattern: str, files: list[Path], fields: list[list[str]], grid
         shape = (1 + max(k[0] for k in keys), 1 + max(k[1] for k in keys))
     else:
         flat = [i - base[0] for (i,) in values]
-        if grid is None:  # the indices span a square (views may be missing)
+        if grid is None:  # the indices span a square of 3x3 or more (views may be missing)
             side = math.isqrt(max(flat) + 1)
-            if side * side != max(flat) + 1:
+            if side * side != max(flat) + 1 or side < 3:
                 return None
             grid = (side, side)
         if max(flat) >= grid[0] * grid[1]:
@@ -187,7 +187,7 @@ def _check_series(folder: Path, files: list[Path], fields: list[list[str]]) -> N
         if n >= 4 and not any("." in t for t in col) and _dense(col):
             raise InputError(
                 f"{folder}: {n} numbered images ({files[0].name} .. {files[-1].name}) do not span a square grid "
-                f"of views: give the grid with --grid U V, or --layout files to read each image as "
+                f"of 3x3 or more views: give the grid with --grid U V, or --layout files to read each image as "
                 "a light field of its own (mosaic or lenslet image)")
 
 
