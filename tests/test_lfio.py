@@ -170,6 +170,13 @@ def test_names_with_two_readings_list_both_and_the_flag(tmp_path):
     assert "admit 2 readings" in message and "mask_{u}_{v}.png" in message and "view_{u}_{v}.png" in message
     assert "--names" in message
     assert torch.equal(views_of(folder, names="view_{u}_{v}.png"), reference())
+    scenes = save_views(tmp_path / "scenes", lambda i, j, u, v: f"lf_1_{u}_{v}.png")
+    save_views(tmp_path / "two", lambda i, j, u, v: f"lf_2_{u}_{v}.png", lf=LF[::-1])
+    for p in (tmp_path / "two").iterdir():
+        p.rename(scenes / p.name)
+    message = error_of(scenes)
+    assert "3 number fields that repeat" in message and "--names 'lf_*_{u}_{v}.png'" in message
+    assert torch.equal(views_of(scenes, names="lf_1_{u}_{v}.png"), reference())
 
 
 def test_missing_view_even_grid_and_unsquare_series_name_what_to_do(tmp_path):

@@ -120,17 +120,23 @@ def _group_readings(texts: tuple[str, ...], files: list[Path], fields: list[list
         index_sets = [(repeating, ("u", "v"))]
     elif not repeating:
         index_sets = [([j], ("i",)) for j, k in enumerate(kinds) if k == "unique" and _dense(_col(fields, j))]
-    else:
-        return []
+    else:  # one repeating field, or three and more (e.g. scene, row, column): no grid we can tell
+        example = _pattern(texts, dict(zip(repeating[-2:], ("u", "v"))))
+        raise InputError(f"{folder}: {n} images named like {files[0].name} have {len(repeating)} number fields that "
+                         "repeat, where a view folder has two (row, column) or one flat index; name them with "
+                         f"--names (e.g. --names '{example}', * for any other field) or use --layout files")
     readings = []
     for index, names in index_sets:
-        marks = dict(zip(index, names))
-        pattern = texts[0] + "".join(
-            (f"{{{marks[j]}}}" if j in marks else "*") + text for j, text in enumerate(texts[1:]))
+        pattern = _pattern(texts, dict(zip(index, names)))
         reading = _grid_reading(pattern, files, [[f[j] for j in index] for f in fields], grid, folder)
         if reading is not None:
             readings.append(reading)
     return readings
+
+
+def _pattern(texts: tuple[str, ...], marks: dict[int, str]) -> str:
+    """The ``--names`` pattern of a group: field ``j`` as ``{marks[j]}``, the other fields as ``*``."""
+    return texts[0] + "".join((f"{{{marks[j]}}}" if j in marks else "*") + text for j, text in enumerate(texts[1:]))
 
 
 def _col(fields: list[list[str]], j: int) -> list[str]:
