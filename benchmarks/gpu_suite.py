@@ -1,0 +1,366 @@
+"""FoP-ASM on one GPU, in one run of at most 8 minutes: the block, the whole models, their operators.
+
+    python benchmarks/gpu_suite.py [--device cuda] [--budget-s 450] [--out DIR]
+    python benchmarks/gpu_suite.py --smoke --out /tmp/suite     # the same code on the CPU, tiny sizes (~2 min)
+
+Sections, in this order (each written to ``results/gpu_<device name>.{md,json}`` as it finishes, so a
+run cut short keeps what it measured):
+
+1. ``block``: one FoP-ASM block (4 auxiliary views, batch 1) against its GEMMs (``bench_block.GemmFloor``:
+   the five 1x1 projections alone) at MiT-B2's four stage sizes for 480x640; forward (eval, no grad)
+   and forward+backward (train, dropout on); CUDA events, medians of alternating runs.
+2. ``models_fp32``: LFX vs CMNeXt (B2 and B4, 480x640, 5 views, batch 1 and 2): forward latency,
+   training step (forward, backward, AdamW) and peak ``max_memory_allocated`` above the memory in use
+   before the run; alternating runs (``_common.time_alternating``); ratios LFX/CMNeXt are medians of
+   the per-round ratios.
+3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
+   (``torch.profiler``'s device events) of one forward and one forward+backward, fp32 eager, batch 1.
+4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).
+5. ``compiled_fp32``, ``compiled_bf16``: section 2 for ``torch.compile``d models at batch 1, compile
+   time apart, and the compiled logits' largest difference from eager.
+
+``--budget-s`` is checked before every unit of work: a unit whose estimated time (the last like unit's
+time, else a guess) does not fit is skipped and recorded as skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+import tempfile
+import time
+import traceback
+from contextlib import nullcontext
+from functools import partial
+from pathlib import Path
+
+import _common
+import torch
+import torch.nn.functional as F
+from _common import machine, markdown_table, peak_memory_of, time_alternating, write_results
+from bench_block import STAGES, GemmFloor, block_train_step
+from bench_overhead import build
+
+from fopasm import FoPASM
+
+DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+SECTIONS = ["block", "models_fp32", "ops", "models_bf16", "models_fp16", "compiled_fp32", "compiled_bf16"]
+FULL = {"size": (480, 640), "variants": ["b2", "b4"], "batches": [1, 2], "stages": STAGES,
+        "repeats": 10, "warmup": 3, "backend": "inductor", "guess_s": {"compile": 150.0}}
+# MiT-B0 at 64x64: its stage maps 16x16 .. 2x2, channels 32/64/160/256. Compile backend "eager": Dynamo's
+# capture alone (graph breaks, guards, the block's path under tracing), about 17 s per model here against
+# 50 s for "aot_eager"; tests/test_compile_lfx.py checks AOT autograd's graphs against eager.
+SMOKE = {"size": (64, 64), "variants": ["b0"], "batches": [1], "repeats": 2, "warmup": 1,
+         "stages": [(32, 16, 16), (64, 8, 8), (160, 4, 4), (256, 2, 2)], "backend": "eager",
+         "guess_s": {"compile": 20.0}}
+VIEWS, CLASSES = 5, 14
+
+
+class Budget:
+    """Seconds left for the run; each unit runs only if its estimate fits."""
+
+    def __init__(self, seconds: float, guesses: dict[str, float]) -> None:
+        self.start, self.seconds, self.last = time.perf_counter(), seconds, dict(guesses)
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def fits(self, kind: str) -> bool:
+        return self.elapsed() + self.last.get(kind, 0.0) <= self.seconds
+
+    def took(self, kind: str, seconds: float) -> None:
+        self.last[kind] = seconds
+
+
+def event_times(fns: dict, *, repeats: int, warmup: int, device: torch.device) -> dict[str, dict]:
+    """Alternating runs timed with CUDA events (kernel time on the stream); on the CPU ``time_alternating``."""
+    if device.type != "cuda":
+        return time_alternating(fns, repeats=repeats, warmup=warmup, device=device)
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    names, times = list(fns), {name: [] for name in fns}
+    for r in range(repeats):
+        marks = []
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fns[name]()
+            end.record()
+            marks.append((name, start, end))
+        torch.cuda.synchronize(device)
+        for name, start, end in marks:
+            times[name].append(start.elapsed_time(end) / 1e3)
+    return {name: {"median": statistics.median(t), "min": min(t), "all": t} for name, t in times.items()}
+
+
+def paired_ratio(result: dict, a: str, b: str) -> float:
+    """Median of the per-round ratios a/b: adjacent runs, so slow drift cancels."""
+    return statistics.median(x / y for x, y in zip(result[a]["all"], result[b]["all"]))
+
+
+def block_unit(shape, cfg, device) -> dict:
+    c, h, w = shape
+    torch.manual_seed(0)
+    block = FoPASM(c, device=device)
+    with torch.no_grad():
+        block.gamma.fill_(0.5)  # gamma != 0: the update is really computed
+    center = torch.randn(1, c, h, w, device=device)
+    aux = torch.randn(1, VIEWS - 1, c, h, w, device=device)
+    timing = partial(event_times, repeats=cfg["repeats"], warmup=cfg["warmup"], device=device)
+    block.eval()
+    with torch.no_grad():
+        fwd = timing({"fopasm": partial(block, center, aux),
+                      "gemms": GemmFloor(block, VIEWS, h * w, device, grad=False).forward})
+    block.train()
+    inputs = (center.clone().requires_grad_(), aux.clone().requires_grad_())
+    grads = (torch.randn_like(center), torch.randn_like(aux))
+    train = timing({"fopasm": partial(block_train_step, block, *inputs, grads),
+                    "gemms": GemmFloor(block, VIEWS, h * w, device, grad=True).train_step})
+    return {"shape": f"{c}x{h}x{w}", "forward": fwd, "train": train,
+            "forward_ratio": paired_ratio(fwd, "fopasm", "gemms"), "train_ratio": paired_ratio(train, "fopasm", "gemms")}
+
+
+def batch_of(cfg, batch: int, device):
+    torch.manual_seed(1)
+    x = torch.randn(batch, VIEWS, 3, *cfg["size"], device=device)
+    return x, torch.randint(0, CLASSES, (batch, *cfg["size"]), device=device)
+
+
+def forward_fn(model, x, dtype):
+    def run():
+        model.eval()
+        with torch.no_grad(), autocast(x.device, dtype):
+            return model(x)
+    return run
+
+
+def train_fn(model, params, x, target, dtype):
+    """One training step: forward (under autocast), loss, backward, AdamW; fp16 with a GradScaler."""
+    opt = torch.optim.AdamW(params, lr=1e-5)
+    scaler = torch.amp.GradScaler(x.device.type) if dtype == torch.float16 else None
+
+    def run():
+        model.train()
+        with autocast(x.device, dtype):
+            out = model(x)
+        loss = F.cross_entropy(out.logits.float(), target) + out.reg_loss
+        opt.zero_grad(set_to_none=True)
+        if scaler is None:
+            loss.backward()
+            opt.step()
+        else:
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+    return run
+
+
+def autocast(device, dtype):
+    return nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
+
+
+def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> dict:
+    """LFX vs CMNeXt: forward, training step, peak memory (and compile time when ``compiled``)."""
+    x, target = batch_of(cfg, batch, device)
+    eager = {name: build(name, variant, VIEWS, device) for name in ("lfx", "cmnext")}
+    row = {"variant": variant, "batch": batch}
+    if compiled:
+        models = {name: torch.compile(m, backend=cfg["backend"]) for name, m in eager.items()}
+        row["compile_s"], row["max_abs_diff_vs_eager"] = {}, {}
+        for name, m in models.items():
+            t0 = time.perf_counter()
+            got = forward_fn(m, x, dtype)()
+            want = forward_fn(eager[name], x, dtype)()
+            row["max_abs_diff_vs_eager"][name] = (got.logits.float() - want.logits.float()).abs().max().item()
+            train_fn(m, eager[name].parameters(), x, target, dtype)()
+            _common.sync(device)
+            row["compile_s"][name] = time.perf_counter() - t0  # the first forward and training step
+    else:
+        models = eager
+    timing = partial(time_alternating, repeats=cfg["repeats"], warmup=cfg["warmup"], device=device)
+    fwd = timing({n: forward_fn(m, x, dtype) for n, m in models.items()})
+    steps = {n: train_fn(m, eager[n].parameters(), x, target, dtype) for n, m in models.items()}
+    train = timing(steps)
+    row.update(forward=fwd, train=train, forward_ratio=paired_ratio(fwd, "lfx", "cmnext"),
+               train_ratio=paired_ratio(train, "lfx", "cmnext"))
+    if not compiled:
+        row["memory"] = {mode: {n: peak_memory_of(fns[n], device) for n in models}
+                         for mode, fns in (("forward", {n: forward_fn(m, x, dtype) for n, m in models.items()}),
+                                           ("train", steps))}
+    return row
+
+
+def device_kernels(fn, device) -> int | None:
+    """Device kernel events (``torch.profiler``) of one ``fn()``; None on the CPU."""
+    if device.type != "cuda":
+        return None
+    fn()
+    acts = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    with torch.profiler.profile(activities=acts) as prof:
+        fn()
+        torch.cuda.synchronize(device)
+    return sum(e.device_type == torch.autograd.DeviceType.CUDA for e in prof.events())
+
+
+def ops_unit(variant, cfg, device) -> dict:
+    from bench_dispatch import count_ops  # the lead's operator counter (aten operators that are not views)
+
+    x, target = batch_of(cfg, 1, device)
+    row = {"variant": variant, "ops": {}, "kernels": {}}
+    for name in ("lfx", "cmnext"):
+        model = build(name, variant, VIEWS, device)
+
+        def fwd_bwd(model=model):
+            model.train()
+            out = model(x)
+            (F.cross_entropy(out.logits, target) + out.reg_loss).backward()
+        fns = {"forward": forward_fn(model, x, None), "fwd+bwd": fwd_bwd}
+        row["ops"][name] = {mode: count_ops(fn) for mode, fn in fns.items()}
+        row["kernels"][name] = {mode: device_kernels(fn, device) for mode, fn in fns.items()}
+    return row
+
+
+def memory_ratio(peaks: dict) -> str:
+    """LFX/CMNeXt peak memory; n/a under 1 MiB (the CPU's resident set moves by pages and reuses freed memory)."""
+    return f"{peaks['lfx'] / peaks['cmnext']:.3f}" if peaks["cmnext"] >= 2**20 else "n/a"
+
+
+def ms(t: dict) -> str:
+    return f"{t['median'] * 1e3:.2f}"
+
+
+def section_table(name: str, rows: list[dict]) -> str:
+    if name == "block":
+        return markdown_table(
+            ["stage C x H x W", "GEMMs fwd ms", "block fwd ms", "block/GEMMs fwd", "GEMMs fwd+bwd ms",
+             "block fwd+bwd ms", "block/GEMMs fwd+bwd"],
+            [[r["shape"], ms(r["forward"]["gemms"]), ms(r["forward"]["fopasm"]), f"{r['forward_ratio']:.2f}x",
+              ms(r["train"]["gemms"]), ms(r["train"]["fopasm"]), f"{r['train_ratio']:.2f}x"] for r in rows])
+    if name == "ops":
+        out = []
+        for r in rows:
+            for what in ("ops", "kernels"):
+                for mode in ("forward", "fwd+bwd"):
+                    cm, lfx = r[what]["cmnext"][mode], r[what]["lfx"][mode]
+                    ratio = f"x{lfx / cm:.2f}" if cm else "n/a"
+                    out.append([r["variant"].upper(), what, mode, cm, lfx, ratio])
+        return markdown_table(["variant", "count", "pass", "CMNeXt", "LFX", "LFX/CMNeXt"], out)
+    header = ["variant", "batch", "CMNeXt fwd ms", "LFX fwd ms", "LFX/CMNeXt fwd", "CMNeXt step ms",
+              "LFX step ms", "LFX/CMNeXt step"]
+    compiled = name.startswith("compiled")
+    header += ["compile s (CMNeXt / LFX)", "max |logits - eager| (CMNeXt / LFX)"] if compiled else \
+        ["CMNeXt step MiB", "LFX step MiB", "LFX/CMNeXt step memory", "LFX/CMNeXt fwd memory"]
+    out = []
+    for r in rows:
+        row = [r["variant"].upper(), r["batch"], ms(r["forward"]["cmnext"]), ms(r["forward"]["lfx"]),
+               f"{r['forward_ratio']:.3f}", ms(r["train"]["cmnext"]), ms(r["train"]["lfx"]), f"{r['train_ratio']:.3f}"]
+        if compiled:
+            row += [f"{r['compile_s']['cmnext']:.0f} / {r['compile_s']['lfx']:.0f}",
+                    f"{r['max_abs_diff_vs_eager']['cmnext']:.1e} / {r['max_abs_diff_vs_eager']['lfx']:.1e}"]
+        else:
+            mem = r["memory"]
+            row += [f"{mem['train']['cmnext'] / 2**20:.0f}", f"{mem['train']['lfx'] / 2**20:.0f}",
+                    memory_ratio(mem["train"]), memory_ratio(mem["forward"])]
+        out.append(row)
+    return markdown_table(header, out)
+
+
+def markdown(data: dict) -> str:
+    cfg = data["config"]
+    lines = [f"# FoP-ASM on {data['device_name']}", "",
+             f"{cfg['size'][0]}x{cfg['size'][1]} input, {VIEWS} views, {CLASSES} classes; medians of "
+             f"{cfg['repeats']} alternating runs after {cfg['warmup']} warm-up runs; ratios are medians of the "
+             f"per-round ratios (LFX/CMNeXt, block/GEMMs). Memory: peak `max_memory_allocated` above the "
+             f"memory in use before the run (on the CPU, resident-set growth: rough). Compile backend "
+             f"`{cfg['backend']}`. Budget {data['budget_s']:.0f} s, used {data['elapsed_s']:.0f} s"
+             + (" (smoke run)." if data["smoke"] else ".")]
+    for name in SECTIONS:
+        sec = data["sections"][name]
+        lines += ["", f"## {name} ({sec['status']})", "", sec["about"]]
+        if sec["rows"]:
+            lines += ["", section_table(name, sec["rows"])]
+        lines += [f"- skipped {s['unit']}: {s['reason']}" for s in sec["skipped"]]
+        lines += [f"- FAILED {s['unit']}: {s['error']}" for s in sec["failed"]]
+    lines += ["", f"Machine: `{data['machine']}`"]
+    return "\n".join(lines)
+
+
+ABOUT = {
+    "block": "FoP-ASM block vs its five 1x1-projection GEMMs (bench_block.GemmFloor), batch 1, 4 auxiliary views, fp32.",
+    "models_fp32": "LFX vs CMNeXt, fp32 eager: forward (eval, no grad), training step (fwd, bwd, AdamW), peak memory.",
+    "ops": "aten operators that are not views (bench_dispatch.count_ops) and device kernels (torch.profiler), "
+           "fp32 eager, batch 1; fwd+bwd is forward, loss and backward without the optimizer.",
+    "models_bf16": "As models_fp32 under bf16 autocast.",
+    "models_fp16": "As models_fp32 under fp16 autocast, training with a GradScaler.",
+    "compiled_fp32": "torch.compile'd models, fp32, batch 1; compile s = first forward + first training step.",
+    "compiled_bf16": "torch.compile'd models under bf16 autocast, batch 1.",
+}
+
+
+def units(cfg) -> list[tuple[str, str, object]]:
+    """(section, unit name, thunk(device)) in running order."""
+    todo = [("block", f"{c}x{h}x{w}", partial(block_unit, (c, h, w), cfg)) for c, h, w in cfg["stages"]]
+    eager = [(f"models_{d}", f"{v} batch {b}", partial(models_unit, v, b, DTYPES[d], cfg))
+             for d in ("fp32",) for v in cfg["variants"] for b in cfg["batches"]]
+    todo += eager + [("ops", v, partial(ops_unit, v, cfg)) for v in cfg["variants"]]
+    todo += [(f"models_{d}", f"{v} batch {b}", partial(models_unit, v, b, DTYPES[d], cfg))
+             for d in ("bf16", "fp16") for v in cfg["variants"] for b in cfg["batches"]]
+    todo += [(f"compiled_{d}", f"{v} batch 1", partial(models_unit, v, 1, DTYPES[d], cfg, compiled=True))
+             for d in ("fp32", "bf16") for v in cfg["variants"]]
+    return todo
+
+
+def sanitized(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--budget-s", type=float, default=450.0, help="seconds for the whole run (default 450)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, MiT-B0, compile backend eager (for CI on the CPU)")
+    parser.add_argument("--out", type=Path, help="results folder (default benchmarks/results; a temporary one with --smoke)")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: CUDA is not available here (use --device cpu, or --smoke)")
+    torch.set_num_threads(args.threads)
+    cfg = SMOKE if args.smoke else FULL
+    _common.RESULTS = args.out or (Path(tempfile.mkdtemp(prefix="gpu_suite_")) if args.smoke else _common.RESULTS)
+    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    name = f"gpu_{sanitized(device_name)}"
+    budget = Budget(args.budget_s, cfg["guess_s"])
+    data = {"device_name": device_name, "smoke": args.smoke, "budget_s": args.budget_s, "elapsed_s": 0.0,
+            "config": {k: v for k, v in cfg.items() if k != "guess_s"}, "machine": machine(args.threads),
+            "sections": {s: {"status": "pending", "about": ABOUT[s], "rows": [], "skipped": [], "failed": []} for s in SECTIONS}}
+    todo = units(cfg)
+    for section, unit, thunk in todo:
+        sec = data["sections"][section]
+        kind = "compile" if section.startswith("compiled") else section
+        if not budget.fits(kind):
+            sec["skipped"].append({"unit": unit, "reason": f"over budget: {budget.elapsed():.0f} s used, "
+                                                           f"~{budget.last.get(kind, 0):.0f} s needed of {args.budget_s:.0f}"})
+        else:
+            t0 = time.perf_counter()
+            try:
+                sec["rows"].append(thunk(device))
+            except Exception as err:  # recorded, and the run goes on: one failure loses no other section
+                traceback.print_exc()
+                sec["failed"].append({"unit": unit, "error": f"{type(err).__name__}: {err}"})
+            budget.took(kind, time.perf_counter() - t0)
+            print(f"{section} {unit}: {time.perf_counter() - t0:.1f} s", flush=True)
+        if len(sec["rows"]) + len(sec["skipped"]) + len(sec["failed"]) == sum(s == section for s, _, _ in todo):
+            sec["status"] = "failed" if sec["failed"] else "done" if not sec["skipped"] else \
+                ("partial" if sec["rows"] else "skipped")
+        data["elapsed_s"] = budget.elapsed()
+        path = write_results(name, markdown(data), data)
+    print(path)
+    if any(sec["failed"] for sec in data["sections"].values()):
+        raise SystemExit("some units failed: see FAILED in " + str(path))
+
+
+if __name__ == "__main__":
+    main()

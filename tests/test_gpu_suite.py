@@ -1,0 +1,47 @@
+"""benchmarks/gpu_suite.py --smoke: the GPU suite's code runs on the CPU and writes every section."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SUITE = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_suite.py"
+SECTIONS = ["block", "models_fp32", "ops", "models_bf16", "models_fp16", "compiled_fp32", "compiled_bf16"]
+
+
+@pytest.mark.slow
+def test_smoke_run_writes_every_section(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, str(SUITE), "--smoke", "--device", "cpu", "--out", str(tmp_path)],
+                         capture_output=True, text=True, env=env, cwd=SUITE.parent, timeout=600)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    data = json.loads((tmp_path / "gpu_cpu.json").read_text())
+    md = (tmp_path / "gpu_cpu.md").read_text()
+    assert list(data["sections"]) == SECTIONS
+    for name, sec in data["sections"].items():
+        assert sec["status"] == "done" and sec["rows"] and not sec["skipped"] and not sec["failed"], (name, sec)
+        assert f"## {name} (done)" in md
+    for row in data["sections"]["block"]["rows"]:
+        assert row["forward_ratio"] > 0 and row["train_ratio"] > 0
+    for name in SECTIONS[3:]:
+        for row in data["sections"][name]["rows"]:
+            assert row["forward"]["lfx"]["median"] > 0 and row["train"]["cmnext"]["median"] > 0, name
+    ops = data["sections"]["ops"]["rows"][0]["ops"]
+    assert ops["lfx"]["forward"] > ops["cmnext"]["forward"] > 0  # FoP-ASM adds operators, it removes none
+    for row in data["sections"]["compiled_fp32"]["rows"]:
+        assert max(row["max_abs_diff_vs_eager"].values()) < 1e-3  # compiled logits equal eager's
+
+
+def test_budget_skips_and_records_what_does_not_fit(tmp_path):
+    """With no time at all every unit is skipped, and each skip is written down with its reason."""
+    run = subprocess.run([sys.executable, str(SUITE), "--smoke", "--device", "cpu", "--out", str(tmp_path),
+                          "--budget-s", "0"], capture_output=True, text=True, cwd=SUITE.parent, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    data = json.loads((tmp_path / "gpu_cpu.json").read_text())
+    for name in SECTIONS:
+        sec = data["sections"][name]
+        assert sec["status"] == "skipped" and not sec["rows"] and sec["skipped"], name
+        assert all("over budget" in s["reason"] for s in sec["skipped"])
