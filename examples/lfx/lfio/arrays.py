@@ -135,45 +135,48 @@ def _h5_arrays(group: Any, prefix: str = "") -> list[str]:
     return names
 
 
+def _load(path: Path, key: str | None) -> tuple[Any, Any, bool]:
+    """The array (numpy, or an HDF5 dataset), the open HDF5 file or None, and whether its axes are reversed."""
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return np.load(path, mmap_mode="r", allow_pickle=False), None, False
+    if suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            return z[_pick([k for k in z.files if z[k].ndim >= 4], key, path)], None, False
+    if suffix == ".mat" and not _is_hdf5(path):
+        import scipy.io
+
+        mat = scipy.io.loadmat(path)
+        return mat[_pick([k for k, v in mat.items() if not k.startswith("__") and np.ndim(v) >= 4], key, path)], None, False
+    import h5py
+
+    handle = h5py.File(path, "r")
+    try:
+        return handle[_pick(_h5_arrays(handle), key, path)], handle, suffix == ".mat"  # MATLAB v7.3: column-major
+    except BaseException:
+        handle.close()
+        raise
+
+
 def open_array(path: Path, key: str | None = None, axes: str | None = None) -> tuple[ArrayLightField, Any]:
     """The light field in an array file and a handle to close when done (or None).
 
     Raises:
         InputError: unreadable; no array under the known names or ``key``; an unknown axis order.
     """
-    suffix = path.suffix.lower()
-    handle = None
-    reversed_axes = False
     try:
-        if suffix == ".npy":
-            array = np.load(path, mmap_mode="r", allow_pickle=False)
-        elif suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                array = z[_pick([k for k in z.files if z[k].ndim >= 4], key, path)]
-        elif suffix == ".mat" and not _is_hdf5(path):
-            import scipy.io
-
-            mat = scipy.io.loadmat(path)
-            array = mat[_pick([k for k, v in mat.items() if not k.startswith("__") and np.ndim(v) >= 4], key, path)]
-        else:
-            import h5py
-
-            handle = h5py.File(path, "r")
-            array = handle[_pick(_h5_arrays(handle), key, path)]
-            reversed_axes = suffix == ".mat"  # MATLAB v7.3 writes column-major
+        array, handle, reversed_axes = _load(path, key)
     except InputError:
-        if handle is not None:
-            handle.close()
         raise
+    except ImportError as err:
+        raise InputError(f"{path}: reading {path.suffix} files needs {err.name} (pip install 'fopasm[examples]')") from None
     except Exception as err:  # numpy, scipy and h5py raise many types; all mean "not a readable array file"
-        if handle is not None:
-            handle.close()
-        raise InputError(f"{path}: unreadable {suffix} file ({first_line(err)})") from None
-    shape = tuple(array.shape[::-1] if reversed_axes else array.shape)
+        raise InputError(f"{path}: unreadable {path.suffix} file ({first_line(err)})") from None
     try:
+        shape = tuple(array.shape[::-1] if reversed_axes else array.shape)
         order = _check_axes(axes, len(shape), path) if axes else detect_axes(shape, path)
         return ArrayLightField(array, order, path, reversed_axes), handle
-    except InputError:
+    except BaseException:
         if handle is not None:
             handle.close()
         raise

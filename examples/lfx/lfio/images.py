@@ -90,6 +90,8 @@ def read_image(path: str | Path) -> Tensor:
                     arr = np.asarray(im.convert("RGBA" if "A" in im.mode else "RGB"))
     except InputError:
         raise
+    except ImportError as err:
+        raise InputError(f"{path}: reading 16-bit images needs {err.name} (pip install 'fopasm[examples]')") from None
     except Exception as err:  # each decoder has its own error types; all mean "not a readable image"
         raise InputError(f"{path}: unreadable image ({first_line(err)})") from None
     return torch.from_numpy(np.ascontiguousarray(_rgb(_to_unit(arr, path), path))).permute(2, 0, 1)
