@@ -11,7 +11,10 @@ LFX against CMNeXt (FoP-ASM off):
 
 Both paths of the block are counted: ``flat`` (whole tensors, the CUDA and small-map path) and
 ``blocked`` (L2-sized pixel blocks, the CPU path for large maps); ``auto`` is what the CPU picks at that
-size. Counts do not depend on the machine, only on the shapes (the blocked path's loops grow with the map).
+size. On the CPU the flat path takes two steps of its own (a floored log-sum-exp and 16-bit dropout
+masks, 4 operators more a block); ``flat, CUDA steps`` counts, on the CPU, the steps every other
+device takes (``torch.logsumexp``, ``torch.native_dropout``). Counts do not depend on the machine,
+only on the shapes (the blocked path's loops grow with the map).
 Writes results/<name>.{md,json}.
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +33,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import fopasm  # noqa: E402
 
+LABEL = {"flat": "flat", "flat-cuda": "flat, CUDA steps", "blocked": "blocked", "auto": "auto (CPU)"}
 BUDGET = {"block forward": 25, "block forward + backward": 75, "model ratio": 1.10}  # issue #17's budget
 
 
@@ -56,6 +61,21 @@ def count_ops(fn: Callable[[], object]) -> int:
     return counter.total
 
 
+@contextlib.contextmanager
+def steps(impl: str):
+    """``fopasm.impl`` for ``flat``, ``blocked``, ``auto``, and ``flat-cuda``: the flat path with the steps of
+    every device but the CPU, counted on the CPU."""
+    from fopasm import _flat
+
+    old = _flat.CPU_STEPS
+    _flat.CPU_STEPS = impl != "flat-cuda"
+    try:
+        with fopasm.impl("flat" if impl == "flat-cuda" else impl):
+            yield
+    finally:
+        _flat.CPU_STEPS = old
+
+
 def block_counts(channels: int = 64, size: tuple[int, int] = (120, 160), views: int = 5,
                  impl: str = "flat", **options) -> dict[str, int]:
     """Operators of one training-mode block: ``forward`` and ``forward + backward`` (grads of both inputs).
@@ -68,7 +88,7 @@ def block_counts(channels: int = 64, size: tuple[int, int] = (120, 160), views: 
         block.subspace.gamma.fill_(0.1)
     center = torch.randn(1, channels, *size, requires_grad=True)
     aux = torch.randn(1, views - 1, channels, *size, requires_grad=True)
-    with fopasm.impl(impl):
+    with steps(impl):
         block(center, aux)  # warm-up: one-time work is not the block's
 
         with OpCounter() as fwd:
@@ -92,7 +112,7 @@ def model_counts(model: torch.nn.Module, x: torch.Tensor, target: torch.Tensor, 
         loss = torch.nn.functional.cross_entropy(out.logits, target, ignore_index=255) + out.reg_loss
         loss.backward()
 
-    with fopasm.impl(impl):
+    with steps(impl):
         fwd()
         forward = count_ops(fwd)
         model.zero_grad(set_to_none=True)
@@ -121,25 +141,25 @@ def main() -> None:
     torch.set_num_threads(1)
     h, w = args.size
     stage1 = (h // 4, w // 4)
-    blocks = {impl: block_counts(64, stage1, args.views, impl) for impl in ("flat", "blocked")}
+    blocks = {impl: block_counts(64, stage1, args.views, impl) for impl in ("flat", "flat-cuda", "blocked")}
     print("block", blocks, flush=True)
     x = torch.randn(args.batch, args.views, 3, h, w)
     target = torch.randint(0, 14, (args.batch, h, w))
     models = {}
     for name, on in (("cmnext", False), ("lfx", True)):
         model = build(args.variant, args.views, on)
-        for impl in (("flat", "auto") if on else ("flat",)):
+        for impl in (("flat", "flat-cuda", "auto") if on else ("flat",)):
             models[f"{name} {impl}"] = model_counts(model, x, target, impl)
             print(name, impl, models[f"{name} {impl}"], flush=True)
         del model
     base = models["cmnext flat"]
     v = args.variant.upper()
-    rows = [[f"one block, stage 1 (64 ch, {stage1[0]}x{stage1[1]}, {args.views - 1} aux views), {impl}",
+    rows = [[f"one block, stage 1 (64 ch, {stage1[0]}x{stage1[1]}, {args.views - 1} aux views), {LABEL[impl]}",
              c["forward"], c["forward + backward"], "", ""] for impl, c in blocks.items()]
     rows.append([f"CMNeXt-{v}", base["forward"], base["forward + backward"], "", ""])
-    for key in ("lfx flat", "lfx auto"):
+    for key in ("lfx flat", "lfx flat-cuda", "lfx auto"):
         c = models[key]
-        rows.append([f"LFX-{v}, block path {key.split()[1]}", c["forward"], c["forward + backward"],
+        rows.append([f"LFX-{v}, block path {LABEL[key.split()[1]]}", c["forward"], c["forward + backward"],
                      f"x{c['forward'] / base['forward']:.3f}", f"x{c['forward + backward'] / base['forward + backward']:.3f}"])
     md = (f"# Operators dispatched (aten, views excluded)\n\n"
           f"{h}x{w}, {args.views} views, batch {args.batch}; block in training mode (dropout 0.1); models: forward "

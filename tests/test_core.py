@@ -202,7 +202,11 @@ def test_channels_last_inputs_give_the_same_result(options):
     x, y = torch.randn(2, 16, 5, 7), torch.randn(2, 3, 16, 5, 7)
     x_cl = x.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
     y_cl = y.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
-    assert_all_close(block_grads(block, x_cl, y_cl)[1], block_grads(block, x, y)[1], rtol=1e-5, atol=1e-6)
+    got, want = block_grads(block, x_cl, y_cl)[1], block_grads(block, x, y)[1]
+    assert_all_close(got[:2], want[:2], rtol=1e-5, atol=1e-6)
+    # Parameter gradients are float32 sums over every pixel, accumulated in another order per layout
+    # (gamma's with much cancellation): to 1e-5 of each one's scale.
+    assert_all_close(got[2:], want[2:], scaled=1e-5)
     assert_all_close(block(x_cl, y_cl), block(x, y), rtol=1e-5, atol=1e-6)
 
 
@@ -297,9 +301,12 @@ def test_parameters_and_macs_reproduce_the_paper(path):
         computed += counter.get_total_flops() / 2
     assert abs(total - 0.248e6) / 0.248e6 < 0.02, total
     assert abs(macs - 1.043e9) / 1.043e9 < 0.05, macs
-    # fopasm computes the same maps with fewer: W_q folded into W_down, and on the blocked path the
-    # residuals kept factored (the flat path forms r_s, one GEMM of few kernels instead of several).
-    assert computed < (0.8 if path == "blocked" else 0.98) * macs, (computed, macs)
+    # The blocked path computes the same maps with fewer (W_q folded into W_down, the residuals kept
+    # factored); the flat path computes the equations as printed, in fewer operators.
+    if path == "blocked":
+        assert computed < 0.8 * macs, (computed, macs)
+    else:
+        assert computed == macs, (computed, macs)
 
 
 @pytest.mark.parametrize("options", ABLATIONS + [dict(marker_lowpass=3), dict(residual_lowpass=3), dict(marker=False)])
@@ -355,7 +362,7 @@ def test_compile_fullgraph_training_equals_eager():
     compiled = torch.compile(block, fullgraph=True, backend="aot_eager")
     got, want = block_grads(compiled, x, y), block_grads(block, x, y)
     assert_all_close(got[0], want[0])
-    assert_all_close(got[1], want[1])
+    assert_all_close(got[1], want[1], scaled=1e-5)  # float32 sums over every pixel (see above)
 
 
 def test_export_succeeds():

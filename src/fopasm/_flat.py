@@ -4,7 +4,7 @@ The same equations as the block-by-block Functions of :mod:`fopasm._ops` and :mo
 (LFX, Sec. III-D), written as one straight line of standard operators that autograd differentiates:
 
     D = X - X_c;  Phi = mean_c D + tau * logsumexp_c(D / tau)       (merge="add")
-    h = W_x X + w_phi Phi + b_h                                      (W_q folded into W_down: w_phi, b_h)
+    Z = W_q Phi + b_q;  h = W_down^z Z + W_down^x X + b_down          (W_down on [Z, X], unconcatenated)
     r = W_up act(h) + b_up                                           the angular residual
     r* = {X_c, r_2..r_S};  r^S = W_up^S (W_down^S r* + b_down^S) + b_up^S
     X^ = X + gamma * Dropout(r^S);  L_reg = ||r* - r^S||^2 / (S*C*H*W)
@@ -37,6 +37,10 @@ from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 
 __all__ = ["flat_block"]
+
+#: Use the CPU's own steps (floored log-sum-exp, 16-bit dropout masks) on CPU tensors in eager mode.
+#: ``benchmarks/bench_dispatch.py`` turns it off to count, on a CPU, what every other device runs.
+CPU_STEPS = True
 
 
 def _gemm(w: Tensor, x: Tensor, b: Tensor | None) -> Tensor:
@@ -71,15 +75,15 @@ def _marker(mk, x: Tensor, x1: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor
 
 
 def _hidden(mk, x: Tensor, phi: Tensor) -> Tensor:
-    """``h = W_x X + w_phi Phi + b_h``: ``(b*a, hid, n)``; ``Z = W_q Phi`` is folded into the weights."""
+    """``h = W_down([W_q Phi + b_q, X]) + b_down`` as three GEMMs, no concatenation: ``(b*a, hid, n)``.
+
+    (The blocked path folds ``W_q`` into ``W_down``; here that would cost more operators than the
+    ``embed_dim``-channel ``Z`` costs arithmetic.)
+    """
     c, d = x.shape[-2], mk.embed_dim
     w_z, w_x = mk.down.weight.flatten(1).split([d, c], dim=1)
-    w_phi = w_z @ mk.proj.weight.flatten(1)  # (hid, 1 or 2)
-    b_h = mk.down.bias
-    if mk.proj.bias is not None:
-        b_h = w_z @ mk.proj.bias if b_h is None else torch.addmv(b_h, w_z, mk.proj.bias)
-    h = _gemm(w_phi, phi.flatten(0, 1).to(x.dtype), b_h)  # a rank-1 (or -2) GEMM with the bias
-    return _gemm(w_x, x.flatten(0, 1), h)
+    z = _gemm(mk.proj.weight.flatten(1), phi.flatten(0, 1).to(x.dtype), mk.proj.bias)  # Z = W_q Phi + b_q
+    return _gemm(w_x, x.flatten(0, 1), _gemm(w_z, z, mk.down.bias))
 
 
 class _MaskedUpdate(torch.autograd.Function):
@@ -98,7 +102,7 @@ class _MaskedUpdate(torch.autograd.Function):
     def backward(ctx, grad):
         r, keep = ctx.saved_tensors
         masked = grad * keep
-        grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1)).mul_(1.0 / ctx.rate) if ctx.needs_input_grad[2] \
+        grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1).to(masked.dtype)).mul_(1.0 / ctx.rate) if ctx.needs_input_grad[2] \
             else None
         return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
 
@@ -125,7 +129,7 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     """
     mk, sub = block.marker, block.subspace
     b, a, c, hh, ww = aux.shape
-    cpu = aux.device.type == "cpu" and not tracing()
+    cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
     x, x1 = aux.flatten(-2), center.flatten(-2).unsqueeze(1)  # (b, a, c, n), (b, 1, c, n)
     h = _hidden(mk, x, _marker(mk, x, x1, (hh, ww), cpu))  # (b*a, hid, n)
     r = _gemm(mk.up.weight.flatten(1), mk.act(h), mk.up.bias).unflatten(0, (b, a))  # (b, a, c, n)

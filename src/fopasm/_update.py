@@ -32,7 +32,7 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     for s in shape:
         n *= s
     drop = round(p * 65536)
-    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
+    bits = torch.randint(-(2**63), 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=device)
     keep = bits.view(torch.int16)[:n] >= drop - 32768
     if cl:
         return keep.view(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2), 1.0 - drop / 65536
