@@ -13,11 +13,12 @@ Every GEMM is one batched call with its bias as the accumulator (``baddbmm``), t
 broadcast over the views (a view, no copy) and read from the convolutions' 4-d weights by
 ``flatten`` (whose gradient is a view too); the center and the auxiliary views go through the
 subspace as one batch, so each weight enters the graph once. No pixel-block loops: one block at
-MiT-B2's stage-1 shape dispatches about 20 operators forward and 70 forward and backward, whatever
-the map size (``benchmarks/bench_dispatch.py``). On a GPU each is at least one kernel launch; under
-``torch.compile`` the element-wise chains fuse. What this path gives up against the blocked one is
-memory and arithmetic: autograd keeps the residuals ``r`` of every view for backward, and ``r`` is
-formed (the blocked path keeps it factored).
+MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23 and 71 on
+the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is at
+least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
+up against the blocked one is memory and arithmetic: autograd keeps the residuals ``r`` of every
+view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
+saves no copy of the input.
 
 Two steps differ on the CPU in eager mode, where x86 computes subnormal results of ``exp`` up to 70x
 slower and ``bernoulli_`` is slow: the log-sum-exp's inputs are floored 80 below the channel maximum
@@ -102,8 +103,9 @@ class _MaskedUpdate(torch.autograd.Function):
     def backward(ctx, grad):
         r, keep = ctx.saved_tensors
         masked = grad * keep
-        grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1).to(masked.dtype)).mul_(1.0 / ctx.rate) if ctx.needs_input_grad[2] \
-            else None
+        grad_gamma = None
+        if ctx.needs_input_grad[2]:
+            grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1).to(masked.dtype)).mul_(1.0 / ctx.rate)
         return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
 
 

@@ -10,8 +10,10 @@ differ in how they walk memory:
   CUDA (and every other device), for small maps on the CPU, and under ``torch.compile``, which fuses
   the element-wise chains into kernels of its own.
 
-``auto`` (the default) picks ``blocked`` only on the CPU for maps whose aux tensor is over 4 MiB
-(float32). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
+``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^18 elements
+(1 MiB in float32): there the blocked path's factored residuals (fewer multiply-accumulates, no
+residual kept) beat the flat path's fewer dispatches; below it, at the main job's scale, the flat
+path is as fast or faster (measured side by side, ``benchmarks/results/paths_cpu.md``). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from ._errors import FoPASMError
 __all__ = ["impl", "get_impl"]
 
 IMPLS = ("auto", "flat", "blocked")
-BLOCKED_MIN_ELEMENTS = 1 << 20  # aux tensors above this many elements take the blocked path on the CPU
+BLOCKED_MIN_ELEMENTS = 1 << 18  # aux tensors above this many elements take the blocked path on the CPU
 _forced: list[str] = []
 
 
