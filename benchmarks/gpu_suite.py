@@ -47,13 +47,13 @@ from fopasm import FoPASM
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 SECTIONS = ["block", "models_fp32", "ops", "models_bf16", "models_fp16", "compiled_fp32", "compiled_bf16"]
 FULL = {"size": (480, 640), "variants": ["b2", "b4"], "batches": [1, 2], "stages": STAGES,
-        "repeats": 10, "warmup": 3, "backend": "inductor", "guess_s": {"compile": 150.0}}
+        "repeats": 10, "warmup": 3, "backend": "inductor", "guess_s": {"compiled": 150.0}}
 # MiT-B0 at 64x64: its stage maps 16x16 .. 2x2, channels 32/64/160/256. Compile backend "eager": Dynamo's
 # capture alone (graph breaks, guards, the block's path under tracing), about 17 s per model here against
 # 50 s for "aot_eager"; tests/test_compile_lfx.py checks AOT autograd's graphs against eager.
 SMOKE = {"size": (64, 64), "variants": ["b0"], "batches": [1], "repeats": 2, "warmup": 1,
          "stages": [(32, 16, 16), (64, 8, 8), (160, 4, 4), (256, 2, 2)], "backend": "eager",
-         "guess_s": {"compile": 20.0}}
+         "guess_s": {"compiled": 20.0}}
 VIEWS, CLASSES = 5, 14
 
 
@@ -312,6 +312,18 @@ def units(cfg) -> list[tuple[str, str, object]]:
     return todo
 
 
+def summary(rows: list[dict]) -> str:
+    """The unit's ratios in one line (LFX/CMNeXt, or block/GEMMs); empty when it failed."""
+    if not rows:
+        return ""
+    r, who = rows[0], "block/GEMMs" if "shape" in rows[0] else "LFX/CMNeXt"
+    if "ops" in r:
+        return "; LFX/CMNeXt " + ", ".join(f"{what} {mode} x{r[what]['lfx'][mode] / r[what]['cmnext'][mode]:.2f}"
+                                          for what in ("ops", "kernels") for mode in ("forward", "fwd+bwd")
+                                          if r[what]["cmnext"][mode])
+    return f"; {who} forward {r['forward_ratio']:.3f}, training step {r['train_ratio']:.3f}"
+
+
 def sanitized(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
@@ -339,7 +351,7 @@ def main() -> None:
     todo = units(cfg)
     for section, unit, thunk in todo:
         sec = data["sections"][section]
-        kind = "compile" if section.startswith("compiled") else section
+        kind = section.split("_")[0]  # the estimate: the last unit's time of the same kind (models_*: one kind)
         if not budget.fits(kind):
             sec["skipped"].append({"unit": unit, "reason": f"over budget: {budget.elapsed():.0f} s used, "
                                                            f"~{budget.last.get(kind, 0):.0f} s needed of {args.budget_s:.0f}"})
@@ -351,7 +363,7 @@ def main() -> None:
                 traceback.print_exc()
                 sec["failed"].append({"unit": unit, "error": f"{type(err).__name__}: {err}"})
             budget.took(kind, time.perf_counter() - t0)
-            print(f"{section} {unit}: {time.perf_counter() - t0:.1f} s", flush=True)
+            print(f"{section} {unit}: {time.perf_counter() - t0:.1f} s{summary(sec['rows'][-1:])}", flush=True)
         if len(sec["rows"]) + len(sec["skipped"]) + len(sec["failed"]) == sum(s == section for s, _, _ in todo):
             sec["status"] = "failed" if sec["failed"] else "done" if not sec["skipped"] else \
                 ("partial" if sec["rows"] else "skipped")
