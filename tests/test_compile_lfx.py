@@ -1,8 +1,8 @@
 """torch.compile of a whole LFX model equals eager: inference, and the gradients of a training step.
 
 On the CPU with backend "aot_eager" (Dynamo's graphs through AOT autograd, run by eager kernels): inductor
-took over 290 s for LFX-B0's forward alone on this project's 2-core CI machine (its C++ kernels
-compile one by one), where aot_eager takes about a minute for both passes. tests/test_cuda.py runs the
+took 290 s for LFX-B0's forward alone on this project's shared 2-core machine (its C++ kernels compile
+one by one; the training graphs take longer still), where this test takes about 70 s in all. tests/test_cuda.py runs the
 same comparison with inductor on a GPU.
 """
 
