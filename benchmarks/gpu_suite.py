@@ -16,8 +16,8 @@ run cut short keeps what it measured):
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
    (``torch.profiler``'s device events) of one forward and one forward+backward, fp32 eager, batch 1.
 4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).
-5. ``compiled_fp32``, ``compiled_bf16``: section 2 for ``torch.compile``d models at batch 1, compile
-   time apart, and the compiled logits' largest difference from eager.
+5. ``compiled_fp32``, ``compiled_bf16``: forward and training step of ``torch.compile``d models at
+   batch 1 (no memory figures), compile time apart, and the compiled logits' largest difference from eager.
 
 ``--budget-s`` is checked before every unit of work: a unit whose estimated time (the last like unit's
 time, else a guess) does not fit is skipped and recorded as skipped.
@@ -170,9 +170,9 @@ def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> d
         models = {name: torch.compile(m, backend=cfg["backend"]) for name, m in eager.items()}
         row["compile_s"], row["max_abs_diff_vs_eager"] = {}, {}
         for name, m in models.items():
+            want = forward_fn(eager[name], x, dtype)()
             t0 = time.perf_counter()
             got = forward_fn(m, x, dtype)()
-            want = forward_fn(eager[name], x, dtype)()
             row["max_abs_diff_vs_eager"][name] = (got.logits.float() - want.logits.float()).abs().max().item()
             train_fn(m, eager[name].parameters(), x, target, dtype)()
             _common.sync(device)
