@@ -37,10 +37,11 @@ NUM_CLASSES = 14
 AUX_NAMES = ["depth", "event", "lidar", "extra"]  # DELIVER only counts them
 # seconds of one run of one model on one thread of this project's CPU machine (forward, training step)
 RUN_S = {"forward": 3.5, "train": 9.5}
+STAND_INS: list[str] = []  # the modules import_deliver stood in for
 
 
-def _stand_ins() -> None:
-    """Modules DELIVER imports but CMNeXt does not need, where they are not installed."""
+def _stand_ins() -> list[str]:
+    """Stand in for the modules DELIVER imports but CMNeXt does not need, where not installed; their names."""
 
     def unused(name):
         def fail(*args, **kwargs):
@@ -61,16 +62,19 @@ def _stand_ins() -> None:
         "fvcore.nn": {"flop_count_table": unused("fvcore"), "FlopCountAnalysis": unused("fvcore")},
         "mmcv": {}, "mmcv.cnn": {"build_norm_layer": build_norm_layer, "ConvModule": unused("mmcv")},
     }
+    used = []
     for name, attrs in fakes.items():
         try:
             __import__(name)
         except ImportError:
+            used.append(name)
             sys.modules[name] = types.ModuleType(name)
             sys.modules[name].__spec__ = importlib.machinery.ModuleSpec(name, None)
             sys.modules[name].__dict__.update(attrs)
             parent, _, child = name.rpartition(".")
             if parent:  # `from fvcore.nn import ...` needs fvcore.nn as an attribute too
                 setattr(sys.modules[parent], child, sys.modules[name])
+    return used
 
 
 def import_deliver(path: Path):
@@ -80,7 +84,7 @@ def import_deliver(path: Path):
                          "checkout")
     import timm  # noqa: F401  (imported before the stand-ins, so it and torch._dynamo see the real modules)
 
-    _stand_ins()
+    STAND_INS.extend(_stand_ins())
     sys.path.insert(0, str(path))
     from semseg.models import CMNeXt
 
@@ -279,9 +283,12 @@ def write_report(args, fwd, train, diffs, scale, elapsed) -> None:
           f"{diffs['cmnext_released']:.3g}, fixed default {diffs['cmnext']:.3g} (the default differs by "
           f"design: the restore step without the reshape, MiT's LayerNorm eps).\n\n"
           + markdown_table(["mode", "model", "median (s)", "range (s)", "vs DELIVER"], rows)
-          + f"\n\nWhat else was running: {args.note or 'see other_heavy_processes below'}.\n\n"
+          + f"\n\nDELIVER from `{args.deliver}`; stand-ins for its unused imports: "
+          f"{', '.join(STAND_INS) or 'none'}.\n\n"
+          f"What else was running: {args.note or 'see other_heavy_processes below'}.\n\n"
           f"Machine: `{info}`\n")
-    data = {"machine": info, "args": {k: str(v) for k, v in vars(args).items()}, "max_abs_diff": diffs,
+    data = {"machine": info, "args": {k: str(v) for k, v in vars(args).items()}, "stand_ins": STAND_INS,
+            "max_abs_diff": diffs,
             "forward": fwd, "train": train, "ratios": ratios, "elapsed_s": elapsed}
     print(write_results(args.name, md, data))
 

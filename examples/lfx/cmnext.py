@@ -168,9 +168,10 @@ class SelfQueryHub(nn.Module):
         score = torch.sigmoid(
             F.conv2d(t, self.score_weight[:a].flatten(0, 1), self.score_bias[:a].flatten(), groups=a)
         )
-        weighted = x + score.unsqueeze(2) * x
-        # the max over views of channels-last maps, computed where the views are the outer axis
-        return weighted, weighted.movedim(2, -1).amax(dim=1).movedim(-1, 1)
+        # x + score * x in one pass, and the max over views, both on the (b, a, h, w, c) view of the maps
+        xm = x.movedim(2, -1)
+        weighted = torch.addcmul(xm, xm, score.unsqueeze(-1))
+        return weighted.movedim(-1, 2), weighted.amax(dim=1).movedim(-1, 1)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, num_views={self.num_views}"
