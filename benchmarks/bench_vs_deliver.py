@@ -31,11 +31,11 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from _common import machine, markdown_table, time_alternating, write_results  # noqa: E402
+from _common import machine, markdown_table, sync, write_results  # noqa: E402
 
 NUM_CLASSES = 14
 AUX_NAMES = ["depth", "event", "lidar", "extra"]  # DELIVER only counts them
-# seconds of one run of one model on one thread of this project's CPU machine (forward, training step)
+# seconds of one run of one model at 480x640 on one thread of this project's CPU machine
 RUN_S = {"forward": 3.5, "train": 9.5}
 STAND_INS: list[str] = []  # the modules import_deliver stood in for
 
@@ -189,9 +189,33 @@ def train_step_fn(name, model, x, target):
     return step
 
 
-def paired(times: dict, name: str) -> dict:
+def time_rounds(fns: dict, *, repeats: int, warmup: int, device: torch.device) -> dict[str, dict]:
+    """Wall-clock and this thread's CPU time of each candidate, in rounds whose order rotates.
+
+    The CPU time (``time.thread_time``; one thread runs the ops on CPU) leaves out the time other processes
+    hold the core, so on a shared machine it is the steadier of the two; on CUDA only wall-clock counts.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times = {name: {"all": [], "cpu_all": []} for name in fns}
+    names = list(fns)
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            sync(device)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            fns[name]()
+            sync(device)
+            times[name]["all"].append(time.perf_counter() - t0)
+            times[name]["cpu_all"].append(time.thread_time() - c0)
+    for t in times.values():
+        t["median"], t["cpu_median"] = statistics.median(t["all"]), statistics.median(t["cpu_all"])
+    return times
+
+
+def paired(times: dict, name: str, key: str = "all") -> dict:
     """Median and range of the per-round ratios name / deliver (runs of one round, so drift cancels)."""
-    r = sorted(a / b for a, b in zip(times[name]["all"], times["deliver"]["all"]))
+    r = sorted(a / b for a, b in zip(times[name][key], times["deliver"][key]))
     return {"median": statistics.median(r), "min": r[0], "max": r[-1]}
 
 
@@ -230,7 +254,8 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     per_round = 4 * (RUN_S["forward"] + (0 if args.no_train else RUN_S["train"]))
-    minutes = (args.repeats + args.warmup) * per_round / 60 + 0.5  # + building the models
+    pixels = args.size[0] * args.size[1] / (480 * 640)
+    minutes = (args.repeats + args.warmup) * per_round * pixels / 60 + 0.5  # + building the models
     print(f"expected run time (one CPU thread): ~{minutes:.0f} min", flush=True)
     models = build_models(deliver_cls, args.views, device)
     g = torch.Generator().manual_seed(0)
@@ -244,13 +269,13 @@ def main(argv=None) -> None:
     print(f"max |logits - DELIVER's|: {diffs} (logits up to {float(ref.abs().max()):.3g})", flush=True)
 
     t0 = time.perf_counter()
-    fwd = time_alternating({n: forward_fn(n, m, x) for n, m in models.items()}, repeats=args.repeats,
-                           warmup=args.warmup, device=device)
+    fwd = time_rounds({n: forward_fn(n, m, x) for n, m in models.items()}, repeats=args.repeats,
+                      warmup=args.warmup, device=device)
     print("forward medians (s):", {n: round(v["median"], 3) for n, v in fwd.items()}, flush=True)
     train = None
     if not args.no_train:
-        train = time_alternating({n: train_step_fn(n, m, x, target) for n, m in models.items()},
-                                 repeats=args.repeats, warmup=args.warmup, device=device)
+        train = time_rounds({n: train_step_fn(n, m, x, target) for n, m in models.items()},
+                            repeats=args.repeats, warmup=args.warmup, device=device)
         print("training-step medians (s):", {n: round(v["median"], 3) for n, v in train.items()}, flush=True)
     elapsed = time.perf_counter() - t0
     write_report(args, fwd, train, diffs, float(ref.abs().max()), elapsed)
@@ -263,13 +288,18 @@ LABELS = {"deliver": "DELIVER CMNeXt-B2", "cmnext_released": "rebuilt CMNeXt-B2,
 def write_report(args, fwd, train, diffs, scale, elapsed) -> None:
     modes = {"forward": fwd, **({"training step": train} if train else {})}
     ratios = {mode: {n: paired(t, n) for n in t if n != "deliver"} for mode, t in modes.items()}
+    cpu_ratios = {mode: {n: paired(t, n, "cpu_all") for n in t if n != "deliver"}
+                  for mode, t in modes.items()}
+
+    def ratio(r):
+        return "1" if r is None else f"x{r['median']:.3f} (x{r['min']:.3f}-x{r['max']:.3f})"
+
     rows = []
     for mode, t in modes.items():
         for n in t:
-            r = ratios[mode].get(n)
             spread = f"{min(t[n]['all']):.3f}-{max(t[n]['all']):.3f}"
-            ratio = "1" if r is None else f"x{r['median']:.3f} (x{r['min']:.3f}-x{r['max']:.3f})"
-            rows.append([mode, LABELS[n], f"{t[n]['median']:.3f}", spread, ratio])
+            rows.append([mode, LABELS[n], f"{t[n]['median']:.3f}", spread, ratio(ratios[mode].get(n)),
+                         f"{t[n]['cpu_median']:.3f}", ratio(cpu_ratios[mode].get(n))])
     info = machine(args.threads)
     md = (f"# Rebuilt CMNeXt-B2 and LFX-B2 against DELIVER's released CMNeXt-B2\n\n"
           f"`python benchmarks/bench_vs_deliver.py --deliver PATH"
@@ -278,18 +308,21 @@ def write_report(args, fwd, train, diffs, scale, elapsed) -> None:
           f"device {args.device}, {args.threads} thread(s), the same weights in all four (LFX's FoP-ASM "
           f"blocks at their identity init); "
           f"medians of {args.repeats} alternating rounds after {args.warmup} warm-up run(s); ratios are the "
-          f"medians (and ranges) of the per-round ratios to DELIVER's run of the same round.\n\n"
+          f"medians (and ranges) of the per-round ratios to DELIVER's run of the same round, for wall-clock "
+          f"time and for this thread's CPU time (which leaves out the time other processes hold the core)."
+          f"\n\n"
           f"Largest logit difference to DELIVER (logits up to {scale:.3g}): released semantics "
           f"{diffs['cmnext_released']:.3g}, fixed default {diffs['cmnext']:.3g} (the default differs by "
           f"design: the restore step without the reshape, MiT's LayerNorm eps).\n\n"
-          + markdown_table(["mode", "model", "median (s)", "range (s)", "vs DELIVER"], rows)
+          + markdown_table(["mode", "model", "median (s)", "range (s)", "vs DELIVER", "CPU time (s)",
+                            "CPU time vs DELIVER"], rows)
           + f"\n\nDELIVER from `{args.deliver}`; stand-ins for its unused imports: "
           f"{', '.join(STAND_INS) or 'none'}.\n\n"
           f"What else was running: {args.note or 'see other_heavy_processes below'}.\n\n"
           f"Machine: `{info}`\n")
     data = {"machine": info, "args": {k: str(v) for k, v in vars(args).items()}, "stand_ins": STAND_INS,
-            "max_abs_diff": diffs,
-            "forward": fwd, "train": train, "ratios": ratios, "elapsed_s": elapsed}
+            "max_abs_diff": diffs, "forward": fwd, "train": train, "ratios": ratios,
+            "cpu_time_ratios": cpu_ratios, "elapsed_s": elapsed}
     print(write_results(args.name, md, data))
 
 
