@@ -290,7 +290,8 @@ def markdown(data: dict) -> str:
 ABOUT = {
     "block": "FoP-ASM block vs its five 1x1-projection GEMMs (bench_block.GemmFloor), batch 1, 4 auxiliary views, fp32.",
     "models_fp32": "LFX vs CMNeXt, fp32 eager: forward (eval, no grad), training step (fwd, bwd, AdamW), peak memory.",
-    "ops": "aten operators that are not views (bench_dispatch.count_ops) and device kernels (torch.profiler), "
+    "ops": "aten operators that are not views (bench_dispatch.count_ops) and device kernels (torch.profiler's "
+           "CUDA events: kernels, memcpy and memset), "
            "fp32 eager, batch 1; fwd+bwd is forward, loss and backward without the optimizer.",
     "models_bf16": "As models_fp32 under bf16 autocast.",
     "models_fp16": "As models_fp32 under fp16 autocast, training with a GradScaler.",
