@@ -131,3 +131,20 @@ def test_in_place_edit_of_the_aux_output_is_caught(aux_in_loss):
         out.aux.mul_(2)
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):
         (out.reg_loss + (out.aux.sum() if aux_in_loss else 0)).backward()
+
+
+def test_autocast_keeps_the_input_instead_of_rebuilding_it_from_16_bit_output():
+    """Under bf16 autocast the output is 16-bit: X rebuilt from it, through the softmax weights exp(D / tau),
+    gave input gradients 60% off their scale. The block keeps X then; they are as close as the flat path's."""
+    block = randomize(FoPASM(64, drop=0.0), 0).train()
+    center, aux = torch.randn(1, 64, 60, 80), torch.randn(1, 4, 64, 60, 80)
+
+    def aux_grad(autocast):
+        a = aux.clone().requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            out = block(center, a)
+            (out.center.float().sum() + out.aux.float().square().sum() * 0.01 + out.reg_loss).backward()
+        return a.grad
+
+    ref, got = aux_grad(False), aux_grad(True)
+    assert (got - ref).abs().max() <= 0.03 * ref.abs().max()

@@ -114,7 +114,8 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
     if p > 0 and cpu:
         return _MaskedUpdate.apply(views, r, gamma, p)
     r = torch.native_dropout(r, p, True)[0] if p > 0 else r
-    return torch.addcmul(views, r, gamma.to(r.dtype))
+    # gamma as it is (float32): under float16 autocast its gradient, a sum over every pixel, stays finite
+    return torch.addcmul(views, r, gamma)
 
 
 def _cat_views(x1: Tensor, x: Tensor) -> Tensor:

@@ -134,8 +134,10 @@ class InputFromOutput:
 
     @staticmethod
     def wanted(aux: Tensor) -> bool:
-        """Whether a block on ``aux`` should link its marker and update: eager, grad on, views present."""
-        return torch.is_grad_enabled() and aux.numel() > 0 and not tracing()
+        """Whether a block on ``aux`` should link its marker and update: eager, grad on, views present, no
+        autocast (its 16-bit output would rebuild ``X`` to 16-bit precision, which the log-sum-exp's
+        softmax weights, ``exp(D / tau)``, amplify)."""
+        return torch.is_grad_enabled() and aux.numel() > 0 and not tracing() and not _autocast(aux.device.type)
 
     @staticmethod
     def after(t: Tensor, out: Tensor) -> Tensor:
@@ -159,6 +161,13 @@ class InputFromOutput:
                 "expect. Build the block with checkpoint=True, which keeps its inputs instead")
         parts, self.parts = self.parts, None
         return RebuiltInput(shape, *parts)
+
+
+def _autocast(device_type: str) -> bool:
+    try:
+        return torch.is_autocast_enabled(device_type)
+    except TypeError:  # torch < 2.4: no device argument
+        return torch.is_autocast_cpu_enabled() if device_type == "cpu" else torch.is_autocast_enabled()
 
 
 class _After(torch.autograd.Function):
