@@ -1,9 +1,9 @@
 """torch.compile of a whole LFX model equals eager: inference, and the gradients of a training step.
 
-On the CPU with backend "aot_eager" (Dynamo's graphs through AOT autograd, run by eager kernels): inductor
-took 290 s for LFX-B0's forward alone on this project's shared 2-core machine (its C++ kernels compile
-one by one; the training graphs take longer still), where this test takes about 70 s in all. tests/test_cuda.py runs the
-same comparison with inductor on a GPU.
+LFX-B2 (the paper's model) at 64x64 on the CPU with backend "aot_eager" (Dynamo's graphs through AOT
+autograd, run by eager kernels): inductor took 290 s for LFX-B0's forward alone on this project's shared
+2-core machine (its C++ kernels compile one by one; the training graphs take longer still), where this
+test takes 45-70 s in all. tests/test_cuda.py runs the same comparison (LFX-B0) with inductor on a GPU.
 """
 
 import pytest
@@ -14,12 +14,12 @@ from fopasm import FoPASM
 from lfx.models import build_lfx
 
 
-def lfx_b0(device="cpu", seed=0):
-    """LFX-B0 with random weights, 5 views, 14 classes, no randomness in training mode (stochastic depth,
-    FoP-ASM dropout and the head's Dropout2d off) and gamma = 0.5 in every block, so that FoP-ASM's own
-    gradients are not zero."""
+def lfx_model(device="cpu", seed=0, variant="b2"):
+    """LFX (MiT-B2 by default) with random weights, 5 views, 14 classes, no randomness in training mode
+    (stochastic depth, FoP-ASM dropout and the head's Dropout2d off) and gamma = 0.5 in every block, so
+    that FoP-ASM's own gradients are not zero."""
     torch.manual_seed(seed)
-    model = build_lfx("seg", "b0", num_views=5, num_classes=14, drop_path_rate=0.0, drop=0.0)
+    model = build_lfx("seg", variant, num_views=5, num_classes=14, drop_path_rate=0.0, drop=0.0)
     for m in model.modules():
         if isinstance(m, torch.nn.Dropout2d | torch.nn.Dropout):
             m.p = 0.0
@@ -27,6 +27,10 @@ def lfx_b0(device="cpu", seed=0):
             with torch.no_grad():
                 m.gamma.fill_(0.5)
     return model.to(device)
+
+
+def lfx_b0(device="cpu", seed=0):
+    return lfx_model(device, seed, "b0")
 
 
 def inputs(device="cpu", size=(64, 64), batch=1):
@@ -56,7 +60,7 @@ def assert_grads_close(got, want, rel=1e-4):
 
 @pytest.mark.slow
 def test_compiled_lfx_equals_eager_in_inference_and_training():
-    model = lfx_b0()
+    model = lfx_model()
     x, target = inputs()
     compiled = torch.compile(model, backend="aot_eager")
     model.eval()
