@@ -6,7 +6,7 @@ One block in training mode (dropout 0.1, gamma 0.1), forward and forward + backw
 shapes of the main job (MiT-B0, 64x64 input, batch 8, 5 views: the views channels-last as CMNeXt's
 hub hands them over) and of LFX-B2 at 480x640 (batch 1), timed ``flat`` against ``blocked`` in
 alternation (medians and minima of ``--repeats`` rounds). ``auto`` picks the blocked path on the CPU
-above 2^18 aux elements (``fopasm._impl``); the table shows what that choice gains at each shape.
+above 2^17 aux elements (``fopasm._impl``); the table shows what that choice gains at each shape.
 Writes results/<name>.{md,json}.
 """
 

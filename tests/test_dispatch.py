@@ -22,8 +22,8 @@ from bench_dispatch import OpCounter, block_counts, build, model_counts  # noqa:
 
 
 def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
-    assert use_blocked("cpu", 2**18 + 1, False)
-    assert not use_blocked("cpu", 2**18, False)  # the main job's largest block (8 x 4 views, 32 x 16 x 16)
+    assert use_blocked("cpu", 2**18, False)  # the main job's stage 1 (8 x 4 views, 32 x 16 x 16)
+    assert not use_blocked("cpu", 2**17, False)  # its stage 2 (8 x 4 views, 64 x 8 x 8)
     assert not use_blocked("cuda", 2**24, False)
     assert not use_blocked("meta", 2**24, False)
     assert not use_blocked("cpu", 2**24, True)

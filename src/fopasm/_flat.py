@@ -9,10 +9,13 @@ The same equations as the block-by-block Functions of :mod:`fopasm._ops` and :mo
     r* = {X_c, r_2..r_S};  r^S = W_up^S (W_down^S r* + b_down^S) + b_up^S
     X^ = X + gamma * Dropout(r^S);  L_reg = ||r* - r^S||^2 / (S*C*H*W)
 
-Every GEMM is one batched call with its bias as the accumulator (``baddbmm``), the weights
-broadcast over the views (a view, no copy) and read from the convolutions' 4-d weights by
-``flatten`` (whose gradient is a view too); the center and the auxiliary views go through the
-subspace as one batch, so each weight enters the graph once. No pixel-block loops: one block at
+Every GEMM is one call with its bias as the accumulator: on NHWC (channels-last) views, as CMNeXt's
+hub hands them over, one ``addmm`` over all pixel tokens, whose weight gradient is one GEMM too, and
+the chain stays NHWC; on NCHW views a batched ``baddbmm`` with the weights broadcast over the views
+(a view, no copy). The weights are read from the convolutions' 4-d weights by ``flatten`` (whose
+gradient is a view too); the centers and the auxiliary views go through the subspace as one batch
+(centers first, so the auxiliary views and their gradients stay one contiguous block), and each
+weight enters the graph once. No pixel-block loops: one block at
 MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23 and 71 on
 the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is at
 least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
@@ -44,9 +47,38 @@ __all__ = ["flat_block"]
 CPU_STEPS = True
 
 
-def _gemm(w: Tensor, x: Tensor, b: Tensor | None) -> Tensor:
-    """``w @ x + b`` over ``x``: ``(B, i, n)``, ``w``: ``(o, i)``, ``b``: ``(o,)`` or ``(B, o, n)`` -> ``(B, o, n)``."""
-    wb = w.to(x.dtype).expand(x.shape[0], *w.shape)
+def _tokens(x: Tensor) -> Tensor | None:
+    """``x`` (``(B, c, n)``) as its ``(B*n, c)`` matrix of pixel tokens (a view) if its memory is NHWC, else None."""
+    t = x.transpose(-1, -2)
+    return t.reshape(-1, x.shape[-2]) if t.is_contiguous() and x.numel() else None
+
+
+def _dense(*ts: Tensor) -> tuple[Tensor, ...]:
+    """The tensors as views whose memory order is their index order, if they share an NHWC layout.
+
+    An element-wise loss or reduction over such views hands back its gradient in the same layout,
+    so nothing upstream copies it into another one.
+    """
+    if all(t.dim() >= 2 and t.transpose(-1, -2).is_contiguous() and not t.is_contiguous() for t in ts):
+        return tuple(t.transpose(-1, -2) for t in ts)
+    return ts
+
+
+def _gemm(w: Tensor, x: Tensor, b: Tensor | None, tokens: bool | None = None) -> Tensor:
+    """``w @ x + b`` over ``x``: ``(B, i, n)``, ``w``: ``(o, i)``, ``b``: ``(o,)`` or ``(B, o, n)`` -> ``(B, o, n)``.
+
+    On NHWC (channels-last) ``x`` one GEMM over all ``B*n`` pixel tokens (``addmm``), its result NHWC
+    too, so a chain of them stays in that layout; its weight gradient is one GEMM as well. Otherwise
+    one batched GEMM with ``w`` broadcast over ``B`` and the bias as the accumulator. ``tokens``
+    forces one of the two (for ``x`` of one channel, which is both).
+    """
+    w = w.to(x.dtype)
+    t = _tokens(x) if tokens is not False else None
+    acc = None if b is None else b.to(x.dtype) if b.dim() == 1 else _tokens(b)
+    if t is not None and (b is None or acc is not None):
+        y = torch.mm(t, w.t()) if acc is None else torch.addmm(acc, t, w.t())
+        return y.view(x.shape[0], x.shape[-1], w.shape[0]).transpose(-1, -2)
+    wb = w.expand(x.shape[0], *w.shape)
     if b is None:
         return torch.bmm(wb, x)
     return torch.baddbmm(b.to(x.dtype)[:, None] if b.dim() == 1 else b, wb, x)
@@ -83,8 +115,9 @@ def _hidden(mk, x: Tensor, phi: Tensor) -> Tensor:
     """
     c, d = x.shape[-2], mk.embed_dim
     w_z, w_x = mk.down.weight.flatten(1).split([d, c], dim=1)
-    z = _gemm(mk.proj.weight.flatten(1), phi.flatten(0, 1).to(x.dtype), mk.proj.bias)  # Z = W_q Phi + b_q
-    return _gemm(w_x, x.flatten(0, 1), _gemm(w_z, z, mk.down.bias))
+    tokens = _tokens(x) is not None  # Z in the layout of X
+    z = _gemm(mk.proj.weight.flatten(1), phi.flatten(0, 1).to(x.dtype), mk.proj.bias, tokens)  # W_q Phi + b_q
+    return _gemm(w_x, x, _gemm(w_z, z, mk.down.bias))
 
 
 class _MaskedUpdate(torch.autograd.Function):
@@ -92,7 +125,7 @@ class _MaskedUpdate(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, views: Tensor, r: Tensor, gamma: Tensor, p: float):
-        keep, rate = dropout_keep_mask(r.shape, p, r.device)
+        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=_tokens(r) is not None and r.shape[-1] > 1)
         keep = keep.to(r.dtype)
         coef = gamma.item() / rate
         ctx.save_for_backward(r, keep)
@@ -102,10 +135,11 @@ class _MaskedUpdate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         r, keep = ctx.saved_tensors
-        masked = grad * keep
+        masked = keep * grad  # in the layout of keep, which is that of r
         grad_gamma = None
         if ctx.needs_input_grad[2]:
-            grad_gamma = torch.dot(masked.reshape(-1), r.reshape(-1).to(masked.dtype)).mul_(1.0 / ctx.rate)
+            m, rr = _dense(masked, r.to(masked.dtype))
+            grad_gamma = torch.dot(m.reshape(-1), rr.reshape(-1)).mul_(1.0 / ctx.rate)
         return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
 
 
@@ -119,10 +153,14 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
 
 
 def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
-    """``cat([x1, x], dim=1)`` flattened to ``(b*s, c, n)``, channels-last (NHWC) when ``x`` is."""
-    if x.shape[-1] > 1 and x.shape[-2] > 1 and x.stride(-2) == 1:
-        return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)], dim=1).flatten(0, 1).transpose(-1, -2)
-    return torch.cat([x1, x], dim=1).flatten(0, 1)
+    """The centers ``x1`` (``(b, c, n)``), then every auxiliary view ``x`` (``(b*a, c, n)``): ``(b + b*a, c, n)``.
+
+    Concatenated along the batch, not per sample, so the auxiliary views stay one contiguous block
+    (their gradients too), in the layout of ``x`` (NHWC when ``x`` is).
+    """
+    if _tokens(x if x.numel() else x1) is not None:  # (no auxiliary view: the layout of the centers)
+        return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
+    return torch.cat([x1, x])
 
 
 def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -133,25 +171,27 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     mk, sub = block.marker, block.subspace
     b, a, c, hh, ww = aux.shape
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
-    x, x1 = aux.flatten(-2), center.flatten(-2).unsqueeze(1)  # (b, a, c, n), (b, 1, c, n)
-    h = _hidden(mk, x, _marker(mk, x, x1, (hh, ww), cpu))  # (b*a, hid, n)
-    r = _gemm(mk.up.weight.flatten(1), mk.act(h), mk.up.bias).unflatten(0, (b, a))  # (b, a, c, n)
+    x, x1 = aux.flatten(-2).flatten(0, 1), center.flatten(-2)  # (b*a, c, n), (b, c, n)
+    phi = _marker(mk, x.unflatten(0, (b, a)), x1.unsqueeze(1), (hh, ww), cpu)  # (b, a, 1 or 2, n)
+    h = _hidden(mk, x, phi)  # (b*a, hid, n)
+    r = _gemm(mk.up.weight.flatten(1), mk.act(h), mk.up.bias)  # (b*a, c, n)
     p = sub.drop.p if sub.training else 0.0
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
         return center, _update(x, r, sub.gamma, p, cpu).reshape(aux.shape), None
-    r_star = torch.cat([x1.to(r.dtype), r], dim=1).flatten(0, 1)  # (b*s, c, n)
+    r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view: (b + b*a, c, n)
     w_d, w_u = sub.down.weight.flatten(1), sub.up.weight.flatten(1)
     r_proj = _gemm(w_u, _gemm(w_d, r_star, sub.down.bias), sub.up.bias)  # r^S of every view
     views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
-    out = _update(views, r_proj, sub.gamma, p, cpu).unflatten(0, (b, a + 1))
-    center_hat, aux_hat = out.split([1, a], dim=1)  # one gradient op (a cat), not two zero-filled ones
+    center_hat, aux_hat = _update(views, r_proj, sub.gamma, p, cpu).split([b, b * a])  # one gradient op
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
     # on the same strides as without the block.
-    center_hat = like_layout(center_hat.squeeze(1), x1.squeeze(1)).reshape(center.shape)
+    center_hat = like_layout(center_hat, x1).reshape(center.shape)
     aux_hat = aux_hat.reshape(aux.shape)
     if block.reg is None:
         return center_hat, aux_hat, None
     # ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast)
-    loss = torch.nn.functional.mse_loss(r_star.float(), r_proj.float()) if r_star.dtype in (
-        torch.float16, torch.bfloat16) else torch.nn.functional.mse_loss(r_star, r_proj)
+    r_star, r_proj = _dense(r_star, r_proj)
+    if r_star.dtype in (torch.float16, torch.bfloat16):
+        r_star, r_proj = r_star.float(), r_proj.float()
+    loss = torch.nn.functional.mse_loss(r_star, r_proj)
     return center_hat, aux_hat, loss if block.reg.weight == 1.0 else loss * block.reg.weight

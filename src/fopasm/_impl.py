@@ -10,10 +10,11 @@ differ in how they walk memory:
   CUDA (and every other device), for small maps on the CPU, and under ``torch.compile``, which fuses
   the element-wise chains into kernels of its own.
 
-``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^18 elements
-(1 MiB in float32): there the blocked path's factored residuals (fewer multiply-accumulates, no
-residual kept) beat the flat path's fewer dispatches; below it, at the main job's scale, the flat
-path is as fast or faster (measured side by side, ``benchmarks/results/paths_cpu.md``). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
+``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^17 elements
+(512 KiB in float32): from there on the blocked path's factored residuals (fewer multiply-accumulates,
+no residual kept) beat the flat path's fewer dispatches (1.2-1.3x at 2^18 elements, 1.3-2.1x at
+LFX-B2's 480x640 stages); below it the flat path is faster (0.65-0.95x of the blocked path's time at
+the main job's stages 2-4; ``benchmarks/results/paths_cpu.md``, measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from ._errors import FoPASMError
 __all__ = ["impl", "get_impl"]
 
 IMPLS = ("auto", "flat", "blocked")
-BLOCKED_MIN_ELEMENTS = 1 << 18  # aux tensors above this many elements take the blocked path on the CPU
+BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
 _forced: list[str] = []
 
 
