@@ -5,6 +5,7 @@ stage-1 shape dispatches <= 25 aten operators forward and <= 75 forward + backwa
 these tests hold it at the shapes they can afford, with a little slack for other torch versions.
 """
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -59,7 +60,7 @@ def test_the_environment_variable_chooses_the_path_in_a_new_process():
             "print(len(calls))\n")
     for impl, calls in (("blocked", "1"), ("auto", "0"), ("flat", "0")):
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                             env={**__import__("os").environ, "FOPASM_IMPL": impl})
+                             env={**os.environ, "FOPASM_IMPL": impl})
         assert out.stdout.strip() == calls, (impl, out.stdout, out.stderr)
 
 

@@ -59,6 +59,10 @@ class FoPASM(nn.Module):
     Which stages carry a block (the stage-wise ablation) and the number of views (the auxiliary-view
     ablation) are chosen by whoever places the blocks: the same block serves any number of views.
 
+    Two execution paths compute the same equations: whole tensors in few operators (GPUs, small maps,
+    ``torch.compile``) and fused pixel-block Functions (large maps on the CPU); ``fopasm.impl`` and
+    ``FOPASM_IMPL`` choose one, the default picks by device and size (see :mod:`fopasm._impl`).
+
     Args:
         channels: feature channels ``c`` of the stage.
 

@@ -27,8 +27,8 @@ Against the benchmarks:
   moves left in the views to the right and up in the views below, so it has ``d = -d_HCI`` here and
   ``refocus`` brings it into focus at ``alpha = -d_HCI``. On the HCI 4D scenes, depth from
   photo-consistency with ``refocus`` recovers the ground truth at ``alpha = -d_HCI`` with a median error
-  of 0.05 px: a figure measured by whoever filed the project's issue 16 on the HCI scenes, not rerun
-  here (the data cannot be downloaded on this project's machines); ``tests/test_lfio.py`` checks the
+  of 0.05 px, as reported in the project's issue 16; not rerun here (the scenes cannot be downloaded
+  on this project's machines); ``tests/test_lfio.py`` checks the
   sign on a light field rendered with HCI's camera geometry. UrbanLF-Syn's disparity maps and DUTLF-V2's
   views were not checked for their sign. ``lfx.synthetic`` renders its scenes in this module's terms
   with nearer layers at larger ``d`` (HCI's sign mirrored; in those scenes only consistency matters).
