@@ -77,17 +77,18 @@ def steps(impl: str):
 
 
 def block_counts(channels: int = 64, size: tuple[int, int] = (120, 160), views: int = 5,
-                 impl: str = "flat", **options) -> dict[str, int]:
+                 impl: str = "flat", device: str = "cpu", **options) -> dict[str, int]:
     """Operators of one training-mode block: ``forward`` and ``forward + backward`` (grads of both inputs).
 
     The loss (a sum of the outputs and ``reg_loss``) is formed outside the count; its backward's seed
-    gradient (one ``ones_like``) is inside.
+    gradient (one ``ones_like``) is inside. ``device="meta"`` counts without computing (every device
+    but the CPU takes the same steps).
     """
-    block = fopasm.FoPASM(channels, **options).train()
+    block = fopasm.FoPASM(channels, device=device, **options).train()
     with torch.no_grad():
         block.subspace.gamma.fill_(0.1)
-    center = torch.randn(1, channels, *size, requires_grad=True)
-    aux = torch.randn(1, views - 1, channels, *size, requires_grad=True)
+    center = torch.randn(1, channels, *size, device=device, requires_grad=True)
+    aux = torch.randn(1, views - 1, channels, *size, device=device, requires_grad=True)
     with steps(impl):
         block(center, aux)  # warm-up: one-time work is not the block's
 

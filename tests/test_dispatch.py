@@ -19,7 +19,7 @@ from fopasm._impl import use_blocked
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-from bench_dispatch import OpCounter, block_counts, build, model_counts  # noqa: E402
+from bench_dispatch import block_counts, build, model_counts  # noqa: E402
 
 
 def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
@@ -70,7 +70,7 @@ def test_flat_block_operator_budget(device):
 
     ``meta`` runs the formulation every device but the CPU runs (fused dropout, plain log-sum-exp).
     """
-    counts = [_counts(64, size, device) for size in ((16, 20), (120, 160))]
+    counts = [block_counts(64, size, 5, "flat", device) for size in ((16, 20), (120, 160))]
     assert counts[0] == counts[1], counts
     assert counts[0]["forward"] <= 25 and counts[0]["forward + backward"] <= 75, counts[0]
 
@@ -88,17 +88,3 @@ def test_lfx_dispatches_at_most_a_fifth_more_than_cmnext_on_the_flat_path():
     for key in ("forward", "forward + backward"):
         assert lfx[key] / cmnext[key] <= 1.2, (key, lfx, cmnext)
 
-
-def _counts(channels, size, device):
-    block = fopasm.FoPASM(channels, device=device).train()
-    with torch.no_grad():
-        block.subspace.gamma.fill_(0.1)
-    center = torch.randn(1, channels, *size, device=device, requires_grad=True)
-    aux = torch.randn(1, 4, channels, *size, device=device, requires_grad=True)
-    with fopasm.impl("flat"):
-        with OpCounter() as fwd:
-            out = block(center, aux)
-        loss = out.center.sum() + out.aux.sum() + out.reg_loss
-        with OpCounter() as bwd:
-            loss.backward()
-    return {"forward": fwd.total, "forward + backward": fwd.total + bwd.total}

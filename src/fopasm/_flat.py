@@ -39,6 +39,7 @@ from torch import Tensor
 
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
+from .functional import avg_lowpass
 
 __all__ = ["flat_block"]
 
@@ -87,9 +88,7 @@ def _gemm(w: Tensor, x: Tensor, b: Tensor | None, tokens: bool | None = None) ->
 def _marker(mk, x: Tensor, x1: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
     """Phi of every view, ``(b, a, 1 or 2, n)``, from ``x``: ``(b, a, c, n)``, ``x1``: ``(b, 1, c, n)``."""
     diff = x - x1
-    if mk.lowpass > 1:
-        from .functional import avg_lowpass  # the low-pass acts on D itself
-
+    if mk.lowpass > 1:  # the low-pass acts on D itself
         diff = avg_lowpass(diff.unflatten(-1, hw), mk.lowpass).flatten(-2)
     if diff.dtype == torch.float16 and mk.lse_pool:  # D / tau overflows float16 for |D| > 4.6e3
         diff = diff.float()
