@@ -47,14 +47,12 @@ sys.path.insert(0, str(HERE))  # `import lfx` and the training scripts when run 
 # torch-free modules: the parent process stays light
 from lfx.ablation_tables import markdown  # noqa: E402
 from lfx.ablations import METRICS, ROW_SETS, Row, rows_of  # noqa: E402
+from lfx.scenes import SEG_SCENES, SOD_SCENES  # noqa: E402
 
 SCRIPTS = {"sod": "train_lfx_dutlf", "seg": "train_lfx_urbanlf"}
 SPLITS = ("test", "holdout")
 HOLDOUT_FRACTION = 0.2
-# --scene strong (synthetic SOD only): the depth contrast of examples/wrap_camouflage.py, objects 3-4.5 px/view in
-# front of a background at +0.5-1 px/view, which small CPU budgets learn; "default" is the renderer's default.
-SCENES = {"default": {}, "strong": {"background_disparity": (0.5, 1.0), "background_sign": 1.0,
-                                    "disparity_gap": (3.0, 4.5)}}
+SCENES = {"seg": SEG_SCENES, "sod": SOD_SCENES}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -70,26 +68,11 @@ def _holdout(dataset: Any) -> tuple[list[int], list[int]]:
     return list(range(n - k)), list(range(n - k, n))
 
 
-def _datasets(script: Any, args: argparse.Namespace, runtime: Any, split: str,
-              scene: str = "default") -> tuple[Any, Any, int, int | None]:
+def _datasets(script: Any, args: argparse.Namespace, runtime: Any, split: str) -> tuple[Any, Any, int, int | None]:
     """Training and evaluation sets of the script's recipe, the number of views and of classes."""
-    from lfx import engine
     from torch.utils.data import Subset
 
-    if script.__name__ == "train_lfx_dutlf" and args.synthetic and SCENES[scene]:
-        from lfx.data import DUTLFV2, RandomScaleCropFlip
-        from lfx.synthetic import write_dutlf
-
-        size, kwargs = tuple(args.size), SCENES[scene]
-        root = engine.synthetic_root(args, runtime, "dutlf", {"train": args.num_samples,
-                                                              "test": max(4, args.num_samples // 4)}, size,
-                                     lambda r, splits, sz, seed: write_dutlf(r, splits, size=sz, seed=seed, **kwargs),
-                                     tag=scene)
-        common = {"representation": args.representation, "views": args.views, "size": size}
-        train = DUTLFV2(root, "train", transform=RandomScaleCropFlip(scale=(1.0, 1.5), crop=size, label_fill=0),
-                        **common)
-        evaluation, num_views, num_classes = script.NativeMasks(DUTLFV2(root, "test", **common)), args.views, None
-    elif script.__name__ == "train_lfx_dutlf":
+    if script.__name__ == "train_lfx_dutlf":
         train, evaluation, num_views = script.build_datasets(args, runtime)
         num_classes = None
     else:
@@ -155,8 +138,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     runtime = engine.setup_runtime(args.device, args.amp)
-    train, evaluation, num_views, num_classes = _datasets(script, args, runtime, spec["split"],
-                                                          spec.get("scene", "default"))
+    train, evaluation, num_views, num_classes = _datasets(script, args, runtime, spec["split"])
     if spec.get("prepare_only"):
         return {}
     if args.warmup is None:
@@ -191,14 +173,19 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _tag(args: argparse.Namespace) -> str:
-    """``<set>_<task>[_<representation>][_holdout]``: the results files' name."""
+    """``<set>_<task>[_<representation>][_<scene>][_holdout]``: the results files' name (the scene unless
+    it is the default)."""
+    return f"{args.set}_{_study(args)}" + ("_holdout" if args.split == "holdout" else "")
+
+
+def _study(args: argparse.Namespace) -> str:
     rep = f"_{args.representation}" if args.task == "sod" and args.set != "representation" else ""
-    return f"{args.set}_{args.task}{rep}" + ("_holdout" if args.split == "holdout" else "")
+    scene = f"_{args.scene}" if args.scene != "default" and args.data_root is None else ""
+    return f"{args.task}{rep}{scene}"
 
 
 def _run_dir(args: argparse.Namespace, row: str, seed: int) -> Path:
-    rep = f"_{args.representation}" if args.task == "sod" and args.set != "representation" else ""
-    return args.out / "runs" / f"{args.task}{rep}_{args.split}" / f"{row}_s{seed}"
+    return args.out / "runs" / f"{_study(args)}_{args.split}" / f"{row}_s{seed}"
 
 
 def _spec(args: argparse.Namespace, name: str, row: Row, seed: int) -> dict[str, Any]:
@@ -210,6 +197,8 @@ def _spec(args: argparse.Namespace, name: str, row: Row, seed: int) -> dict[str,
         flags += ["--data-root", str(args.data_root)]
     if args.max_steps is not None:
         flags += ["--max-steps", str(args.max_steps)]
+    if args.scene != "default":
+        flags += ["--scene", args.scene]
     flags += [*args.passthrough, *row.flags]
     spec = {"task": args.task, "row": name, "seed": seed, "split": args.split, "model": row.model,
             "options": row.options, "flags": flags}
@@ -302,9 +291,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--data-root", type=Path, default=None, help="the real dataset (default: the synthetic set)")
     parser.add_argument("--data-cache", type=Path, default=None, help="rendered synthetic sets (default <out>/data)")
     parser.add_argument("--max-steps", type=int, default=None, help="optimizer steps per run (smoke runs)")
-    parser.add_argument("--scene", choices=sorted(SCENES), default="default",
-                        help="synthetic SOD scenes: the renderer's default depth contrast, or strong (objects "
-                             "3-4.5 px/view nearer than a background at +0.5-1 px/view)")
+    parser.add_argument("--scene", default="default",
+                        help="synthetic scenes, passed to the training script as --scene: seg "
+                             f"{', '.join(SEG_SCENES)}; sod {', '.join(SOD_SCENES)} (the scripts' --help says what they are)")
     parser.add_argument("--list", action="store_true", help="print the rows of --set and exit")
     parser.add_argument("--collect", action="store_true",
                         help="write the results files from the runs finished so far and start none")
@@ -316,6 +305,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.data_cache = args.data_cache or args.out / "data"
     if args.jobs < 1:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.scene not in SCENES[args.task]:
+        parser.error(f"--scene {args.scene} is not a --task {args.task} scene; those are: {' '.join(SCENES[args.task])}")
     rows = rows_of(args.set, args.task, args.representation)
     unknown = sorted(set(args.rows or []) - set(rows))
     if unknown:

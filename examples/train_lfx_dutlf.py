@@ -34,6 +34,7 @@ from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
 from lfx.metrics import SODMetrics, prepare_sod_prediction
+from lfx.scenes import SOD_SCENES, describe
 from lfx.synthetic import write_dutlf
 
 # Real data: architecture.md §6.1 (LF Tracy's 256x256) with the CMNeXt optimiser; synthetic: a CPU budget.
@@ -51,6 +52,8 @@ EPILOG = f"""recipes (flags left unset take these):
   synthetic (no --data-root, or --synthetic): {SYNTHETIC['num_samples']} training + {SYNTHETIC['num_samples'] // 4} test camouflage scenes at
     {SYNTHETIC['size'][0]}x{SYNTHETIC['size'][1]}, MiT-{SYNTHETIC['variant']} from random init, batch {SYNTHETIC['batch_size']}, {SYNTHETIC['epochs']} epochs, AdamW lr {SYNTHETIC['lr']},
     warm-up {SYNTHETIC['warmup']} steps then poly 0.9, zoom 1-1.5x + crop + h-flip; evaluation every {SYNTHETIC['eval_every']} epochs.
+  --scene NAME picks the synthetic scenes:
+{describe(SOD_SCENES)}
   DUTLF-V2 has no validation split: evaluation runs on Test, and best.pt is the lowest test MAE seen, so
   it is selected on the test set; report the last epoch's numbers (last.pt) for an unbiased test score.
 """
@@ -62,6 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     engine.add_common_args(parser)
     parser.add_argument("--representation", choices=("sai", "fs"), default="fs",
                         help="sai: views from the 9x9 mosaic; fs: all-in-focus image + focal slices")
+    parser.add_argument("--scene", choices=sorted(SOD_SCENES), default="default",
+                        help="synthetic scenes (see below; ignored with real data)")
     parser.add_argument("--views", type=int, default=5,
                         help="inputs per sample incl. the center/all-in-focus image (sai: 1, 5, 9, 33 or 81; fs: 1..13)")
     args = parser.parse_args(argv)
@@ -144,8 +149,11 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
     size = tuple(args.size)
     if args.synthetic:
         n_test = max(4, args.num_samples // 4)
+        scene = SOD_SCENES[args.scene].render  # the default's cache key predates --scene and is unchanged
+        tag = f"{args.scene}-{engine.scene_tag(scene)}" if args.scene != "default" else ""
         root = engine.synthetic_root(args, runtime, "dutlf", {"train": args.num_samples, "test": n_test}, size,
-                                     lambda r, splits, sz, seed: write_dutlf(r, splits, size=sz, seed=seed))
+                                     lambda r, splits, sz, seed: write_dutlf(r, splits, size=sz, seed=seed, **scene),
+                                     tag=tag)
         # zoom 1-1.5x, crop back to the rendered size, h-flip (against memorising the few scenes)
         train_tf = RandomScaleCropFlip(scale=(1.0, 1.5), crop=size, label_fill=0)
     else:

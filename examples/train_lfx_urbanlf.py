@@ -36,17 +36,17 @@ from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import IGNORE_INDEX, URBANLF_CLASSES, RandomScaleCropFlip, UrbanLF
 from lfx.metrics import SegMetrics
+from lfx.scenes import SEG_SCENES, describe
 from lfx.synthetic import write_urbanlf
 
 from fopasm.lightfield import VIEW_SETS
 
-SYN_TYPES = 1  # object types of the synthetic scenes: classes = background + hidden object
-SYN_CLASSES = ("background", "hidden object")
-#: The synthetic scenes (``lfx.synthetic.sample_scene`` options): camouflaged (the center view is one
-#: texture, so it shows nothing of the objects), the background plane at 0.5-1 px/view and 1-3 objects
-#: 2.5-5.5 px/view nearer. In a pilot with two object types told apart by shape and depth band, the
-#: objects were found but their types mostly confused within the CPU budget (val mIoU ~50).
-SCENE = {"background_disparity": (0.5, 1.0), "background_sign": 1.0, "disparity_gap": (2.5, 5.5)}
+#: The main job's synthetic scenes (``--scene default``, ``lfx.scenes.SEG_SCENES``): camouflaged (the center
+#: view is one texture, so it shows nothing of the objects), the background plane at 0.5-1 px/view and 1-3
+#: objects 2.5-5.5 px/view nearer, one object class.
+SCENE = dict(SEG_SCENES["default"].render)
+SYN_TYPES = SCENE.pop("num_types")  # object types: classes = background + hidden object
+SYN_CLASSES = SEG_SCENES["default"].classes
 # Recipes: real data follows CMNeXt/CMX on UrbanLF (architecture.md §3.4, §7.6); the synthetic one is
 # sized to finish on 2 CPU cores in under 10 minutes, from random initialisation.
 REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr": 6e-5, "warmup_epochs": 10,
@@ -72,7 +72,9 @@ EPILOG = f"""recipes (flags left unset take these):
     random zoom 1-1.5x + crop + h-flip; validation every {SYNTHETIC['eval_every']} epochs. The run ends with
     summary.json and prints the all-background (chance) level beside the final mIoU; --model center
     (MiT on the center view alone) is the control that cannot see the objects.
-{MEASURED}"""
+{MEASURED}
+  --scene NAME picks the synthetic scenes (default: the main job's, above):
+{describe(SEG_SCENES)}"""
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -82,6 +84,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--views", default="cross5", choices=VIEW_SETS,
                         help="sub-aperture view set, center first (cross5 = center + its 4 neighbours)")
     parser.add_argument("--representation", default="sai", help=argparse.SUPPRESS)  # UrbanLF has SAIs only
+    parser.add_argument("--scene", choices=sorted(SEG_SCENES), default="default",
+                        help="synthetic scenes (see below; ignored with real data)")
     args = parser.parse_args(argv)
     engine.check_args(parser, args)
     synthetic = args.synthetic or args.data_root is None
@@ -159,11 +163,13 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
     if args.synthetic:
         n_val = max(4, args.num_samples // 4)
         size = tuple(args.size)
+        spec = SEG_SCENES[args.scene]
+        scene = {k: v for k, v in spec.render.items() if k != "num_types"}
         root = engine.synthetic_root(
             args, runtime, "urbanlf", {"train": args.num_samples, "val": n_val}, size,
-            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, num_types=SYN_TYPES, **SCENE),
-            tag=f"types{SYN_TYPES}-{engine.scene_tag(SCENE)}")
-        num_classes = 1 + SYN_TYPES
+            lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, **spec.render),
+            tag=f"types{spec.num_types}-{engine.scene_tag(scene)}")
+        num_classes = 1 + spec.num_types
         # zoom 1-1.5x, crop back to the rendered size and h-flip: without it the model memorises the
         # training scenes' textures and stays at chance on new ones
         train_tf = RandomScaleCropFlip(scale=(1.0, 1.5), crop=size)
@@ -194,7 +200,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"{args.model} MiT-{args.variant}, {len(train_set.coords)} views, {num_classes} classes, "
               f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(val_set)} val samples; "
               f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
-    names = SYN_CLASSES if args.synthetic else URBANLF_CLASSES
+    names = SEG_SCENES[args.scene].classes if args.synthetic else URBANLF_CLASSES
     task = SegTask(num_classes, args.num_figures, names)
     inference = engine.inference_config("seg", names, "sai", coords=train_set.coords, aux_norm=train_set.aux_norm)
     result = engine.fit(args, model, train_set, val_set, task, runtime, inference)

@@ -152,3 +152,37 @@ def test_gamma_warmup_holds_gamma_at_its_initial_value(tmp_path):
     held, free = (json.loads((tmp_path / n / "metrics.jsonl").read_text().splitlines()[-1])["gammas"]
                   for n in ("held", "free"))
     assert held == [0.5] * 4 and all(g != 0.5 for g in free)
+
+
+def test_named_scenes_reach_the_scripts_and_name_the_files(tmp_path):
+    """--scene renders the named scenes (seg: bands has 3 classes), names the results files and run folders
+    after them, and an unknown scene for the task is refused before anything runs."""
+    argv = ["--set", "core", "--task", "seg", "--scene", "bands", "--seeds", "0", "--rows", "cmnext", "center",
+            "--max-steps", "1", "--out", str(tmp_path), *TINY]
+    path = ablate.main(argv)
+    assert path == tmp_path / "ablation_core_seg_bands.json"
+    data = check_shape(path, ["cmnext", "center"], [0], ablate.METRICS["seg"])
+    assert data["scene"] == "bands"
+    result = json.loads((tmp_path / "runs" / "seg_bands_test" / "cmnext_s0" / "result.json").read_text())
+    assert "--scene" in result["spec"]["flags"]
+    rendered = [p.name for p in (tmp_path / "data").iterdir()]
+    assert len(rendered) == 1 and "types2-" in rendered[0]
+    record = json.loads((tmp_path / "runs" / "seg_bands_test" / "cmnext_s0" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert len(record["IoU"]) == 3  # background + the scene's two object types
+    with pytest.raises(SystemExit):
+        ablate.parse_args(["--task", "seg", "--scene", "strong"])
+    sod = ablate.main(["--set", "core", "--task", "sod", "--representation", "fs", "--scene", "strong", "--seeds", "0",
+                       "--rows", "cmnext", "--max-steps", "1", "--out", str(tmp_path / "sod"), *TINY])
+    assert sod.name == "ablation_core_sod_fs_strong.json"
+    assert (tmp_path / "sod" / "runs" / "sod_fs_strong_test" / "cmnext_s0" / "result.json").is_file()
+
+
+def test_scene_option_of_the_training_scripts():
+    assert train_lfx_urbanlf.parse_args([]).scene == "default"
+    assert train_lfx_urbanlf.SCENE == {k: v for k, v in ablate.SEG_SCENES["default"].render.items() if k != "num_types"}
+    with pytest.raises(SystemExit):
+        train_lfx_urbanlf.parse_args(["--scene", "strong"])
+    assert train_lfx_dutlf.parse_args(["--scene", "strong"]).scene == "strong"
+    for script, scenes in ((train_lfx_urbanlf, ablate.SEG_SCENES), (train_lfx_dutlf, ablate.SOD_SCENES)):
+        epilog = script.EPILOG
+        assert all(f"    {name}: " in epilog for name in scenes)

@@ -35,6 +35,7 @@ def _core(task: str, representation: str | None) -> dict[str, Row]:
                         doc="manifold subspace only, no marker, no L_reg (Exp.2)"),
         "manifold_reg": Row(options={"marker": False}, doc="manifold subspace + L_reg, no marker (Exp.1)"),
         "lfx": Row(doc="full LFX: marker + manifold + L_reg"),
+        "center": Row("center", doc="MiT on the center view alone: the control that cannot see the camouflaged objects"),
         "cmnext_released": Row("cmnext", flags=("--released-cmnext",),
                                doc="CMNeXt as DELIVER released it: restore-step reshape, camera LN eps 1e-5"),
         "lfx_released": Row(flags=("--released-cmnext",), baseline="cmnext_released",
