@@ -64,6 +64,35 @@ def effects(data: dict[str, Any], metric: str) -> list[tuple[str, float, float, 
     return out
 
 
+def summary(paths: list[Path], metric: str | None = None) -> str:
+    """A Markdown table, one line per regime: the all-background, center-only and CMNeXt levels of the
+    headline metric, then each FoP-ASM row's paired difference to CMNeXt (row − CMNeXt, as the tables
+    write it, so for MAE negative is better) with its 95% interval; ``**`` marks an interval clear of 0."""
+    lines = ["| regime | metric | all-background | center only | CMNeXt | "
+             + " | ".join(f"Δ {r}" for r in ROWS) + " |", "|---|---|---|---|---|" + "---|" * len(ROWS)]
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        key = metric or HEADLINE[data["task"]]
+        rows = data["rows"]
+        chance = (data.get("chance") or {}).get(f"chance_{key}")
+        center = mean_ci(rows["center"]["metrics"][key]).format(3) if "center" in rows else "-"
+        cells = []
+        drawn = {name: (mean, half) for name, mean, half, _ in effects(data, key)}
+        sign = -1.0 if key in LOWER_IS_BETTER else 1.0
+        for name in ROWS:
+            if name not in drawn:
+                cells.append("-")
+                continue
+            mean, half = drawn[name]
+            text = f"{sign * mean:+.3f} ± {half:.3f}"
+            cells.append(f"**{text}**" if abs(mean) > half else text)
+        seeds = len(rows[BASELINE]["seeds"])
+        lines.append(f"| {regime_label(data)} ({seeds} seeds) | {key} | "
+                     + ("-" if chance is None else f"{chance:.3f}") + f" | {center} | "
+                     + mean_ci(rows[BASELINE]["metrics"][key]).format(3) + " | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(paths: list[Path], out: Path, metric: str | None = None) -> Path:
     """Draw one panel per results file into ``out`` (PNG, written atomically); returns ``out``."""
     import matplotlib
@@ -116,11 +145,14 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("results", type=Path, nargs="+", help="ablation_core_*.json files of ablate.py, one per regime")
     parser.add_argument("--out", type=Path, default=Path("core_effects.png"), help="the PNG to write")
     parser.add_argument("--metric", default=None, help="the metric to draw (default: mIoU for seg, MAE for SOD)")
+    parser.add_argument("--markdown", action="store_true", help="also print the chart's numbers as a Markdown table")
     args = parser.parse_args(argv)
     for p in args.results:
         if not p.is_file():
             parser.error(f"results file {p} does not exist")
     path = plot(args.results, args.out, args.metric)
+    if args.markdown:
+        print(summary(args.results, args.metric))
     print(f"wrote {path}")
     return path
 

@@ -64,3 +64,16 @@ def test_chart_has_one_panel_per_regime_and_clear_errors(tmp_path, capsys):
         plot_core_effects.main([str(no_base), "--out", str(tmp_path / "y.png")])
     with pytest.raises(SystemExit, match="metric 'Sm' not in"):
         plot_core_effects.main([str(files[0]), "--metric", "Sm", "--out", str(tmp_path / "z.png")])
+
+
+def test_markdown_summary_gives_levels_and_marks_resolved_differences(tmp_path):
+    seg = results_file(tmp_path, "seg", {"cmnext": [70.0, 72.0, 74.0], "lfx": [71.0, 73.0, 75.1],
+                                         "center": [30.0, 30.5, 31.0]})
+    sod = results_file(tmp_path, "sod", {"cmnext": [0.10, 0.12, 0.08], "marker": [0.12, 0.11, 0.10]})
+    table = plot_core_effects.summary([seg, sod]).splitlines()
+    assert len(table) == 4
+    lfx = paired_ci([71.0, 73.0, 75.1], [70.0, 72.0, 74.0])  # +1.033, a small spread: resolved
+    assert f"**{lfx.mean:+.3f} ± {lfx.half_width:.3f}**" in table[2]
+    assert "| 30.000 |" in table[2] and table[2].startswith("| seg, default scene (3 seeds) | mIoU | 30.000 | 30.500")
+    marker = paired_ci([0.12, 0.11, 0.10], [0.10, 0.12, 0.08])  # as the tables write it: row − CMNeXt
+    assert f"| {marker.mean:+.3f} ± {marker.half_width:.3f} |" in table[3] and "**" not in table[3]
