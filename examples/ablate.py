@@ -16,7 +16,7 @@ share start from the same weights (each run first builds the full LFX with the s
 tensor of matching name and shape into its own model). Runs go ``--jobs`` at a time, one thread each
 unless ``--threads`` says otherwise, on CPU or GPU (``--device``); a run whose ``result.json`` was written
 with the same flags is never rerun, an unfinished one starts again. After every run the results are
-written to ``<out>/ablation_<set>_<task>[_<representation>].json`` (per row the seeds and one value per
+written to ``<out>/ablation_<set>_<task>[_<representation>][_<scene>].json`` (per row the seeds and one value per
 seed of each metric) and a ``.md`` beside it: per row and metric the mean ± the half-width of its 95%
 Student-t interval over seeds, and the paired difference to the row's baseline (``cmnext`` unless
 the row names another) with its 95% interval.
@@ -24,7 +24,8 @@ the row names another) with its 95% interval.
 ``--split test`` (default) scores on the split the training script evaluates on (DUTLF-V2's Test;
 UrbanLF's val, as its test split has no labels); ``--split holdout`` trains on the first 80% of the
 training split and scores on the rest, for choosing settings without touching the test set (files get
-a ``_holdout`` suffix).
+a ``_holdout`` suffix). ``--scene NAME`` picks the synthetic scenes (``lfx.scenes``; the training scripts'
+``--help`` lists them with their parameters) and is passed through to the script.
 """
 
 from __future__ import annotations
@@ -151,7 +152,8 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     task = (script.SODTask(args.num_figures) if spec["task"] == "sod"
             else script.SegTask(num_classes, args.num_figures))
     t0 = time.time()
-    result = engine.fit(args, model, train, evaluation, task, runtime)
+    inference = script.inference_config(args, train.dataset if hasattr(train, "indices") else train)
+    result = engine.fit(args, model, train, evaluation, task, runtime, inference)  # what predict_lfx.py reads
     metrics = {k: float(v) for k, v in result["metrics"].items() if isinstance(v, (int, float))}
     records = [json.loads(line) for line in (Path(args.out) / "metrics.jsonl").read_text().splitlines() if line]
     trajectory = [{k: r.get(k) for k in ("epoch", "step", "gammas", "grad_norm", "fopasm_grad_norm", "gamma_grad")}

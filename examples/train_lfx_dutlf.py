@@ -165,6 +165,13 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
     return train, NativeMasks(test), args.views
 
 
+def inference_config(args: argparse.Namespace, train_set: Dataset) -> dict[str, Any]:
+    """What the model trained on ``train_set`` takes, for its checkpoints' ``config["inference"]``."""
+    return engine.inference_config(
+        "sod", ["salient object"], args.representation, coords=getattr(train_set, "coords", None),
+        slices=getattr(train_set, "slices", None), input_size=args.size, aux_norm=train_set.aux_norm)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = time.time()
     args = parse_args(argv)
@@ -185,10 +192,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(test_set)} test samples; "
               f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
     task = SODTask(args.num_figures)
-    inference = engine.inference_config(
-        "sod", ["salient object"], args.representation, coords=getattr(train_set, "coords", None),
-        slices=getattr(train_set, "slices", None), input_size=args.size, aux_norm=train_set.aux_norm)
-    result = engine.fit(args, model, train_set, test_set, task, runtime, inference)
+    result = engine.fit(args, model, train_set, test_set, task, runtime, inference_config(args, train_set))
     if runtime.is_main:
         print(engine.report(result, METRIC_KEYS, task.chance))
         result["summary"] = engine.write_summary(result, METRIC_KEYS, task.chance, time.time() - started, task="sod",

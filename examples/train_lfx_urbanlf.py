@@ -181,6 +181,17 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
     return train, val, num_classes
 
 
+def class_names(args: argparse.Namespace) -> Sequence[str]:
+    """The classes' names in output order: the synthetic scene's, or UrbanLF's."""
+    return SEG_SCENES[args.scene].classes if args.synthetic else URBANLF_CLASSES
+
+
+def inference_config(args: argparse.Namespace, train_set: Dataset) -> dict[str, Any]:
+    """What the model trained on ``train_set`` takes, for its checkpoints' ``config["inference"]``."""
+    return engine.inference_config("seg", class_names(args), "sai", coords=train_set.coords,
+                                   aux_norm=train_set.aux_norm)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = time.time()
     args = parse_args(argv)
@@ -200,10 +211,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(f"{args.model} MiT-{args.variant}, {len(train_set.coords)} views, {num_classes} classes, "
               f"{params / 1e6:.2f}M parameters; {len(train_set)} train / {len(val_set)} val samples; "
               f"device {runtime.device}, {runtime.world_size} process(es), amp {args.amp}")
-    names = SEG_SCENES[args.scene].classes if args.synthetic else URBANLF_CLASSES
-    task = SegTask(num_classes, args.num_figures, names)
-    inference = engine.inference_config("seg", names, "sai", coords=train_set.coords, aux_norm=train_set.aux_norm)
-    result = engine.fit(args, model, train_set, val_set, task, runtime, inference)
+    task = SegTask(num_classes, args.num_figures, class_names(args))
+    result = engine.fit(args, model, train_set, val_set, task, runtime, inference_config(args, train_set))
     if runtime.is_main:
         print(engine.report(result, ("mIoU", "mAcc", "Acc"), task.chance))
         result["summary"] = engine.write_summary(result, ("mIoU", "mAcc", "Acc"), task.chance, time.time() - started,

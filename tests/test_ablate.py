@@ -15,6 +15,7 @@ import train_lfx_dutlf
 import train_lfx_urbanlf
 from fopasm.lightfield import view_set
 from lfx import engine
+from lfx.data import URBANLF_CLASSES
 from lfx.stats import mean_ci, paired_ci
 from lfx.synthetic import write_dutlf, write_urbanlf
 
@@ -48,6 +49,9 @@ def test_smoke_two_rows_one_seed_writes_both_files_and_resumes(tmp_path, capsys)
     assert record["grad_norm"] > 0 and all(g >= 0 for g in record["fopasm_grad_norm"])
     result = json.loads((run / "result.json").read_text())
     assert result["steps"] == 2 and result["copied_tensors"] > 0
+    # a run's checkpoint says what the model takes, so predict_lfx.py reads it like a training script's
+    inference = torch.load(run / "last.pt", weights_only=True)["config"]["inference"]
+    assert (inference["task"], inference["representation"], len(inference["coords"])) == ("sod", "sai", 5), inference
 
     stamp = (run / "result.json").stat().st_mtime_ns
     capsys.readouterr()
@@ -81,6 +85,9 @@ def test_real_layouts_both_tasks(tmp_path):
                        str(tmp_path / "UrbanLF"), "--out", str(tmp_path / "seg"), *small])
     data = check_shape(seg, ["cmnext", "s1"], [0], ablate.METRICS["seg"])
     assert (data["task"], data["representation"], data["split"]) == ("seg", None, "val")
+    inference = torch.load(tmp_path / "seg" / "runs" / "seg_test" / "s1_s0" / "last.pt",
+                           weights_only=True)["config"]["inference"]
+    assert (inference["task"], inference["class_names"]) == ("seg", list(URBANLF_CLASSES)), inference
     sod = ablate.main(["--set", "representation", "--task", "sod", "--rows", "lfx_fs", "--data-root",
                        str(tmp_path / "DUTLF"), "--out", str(tmp_path / "sod"), *small])
     assert sod.name == "ablation_representation_sod.json"
