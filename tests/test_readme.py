@@ -1,5 +1,7 @@
-"""The README's Python examples run as written, and its cost table matches what block_cost.py prints."""
+"""The README's Python examples run as written, its cost table matches what block_cost.py prints, and its
+"Does FoP-ASM help?" table is what the committed results files say."""
 
+import json
 import re
 import subprocess
 import sys
@@ -25,3 +27,31 @@ def test_readme_cost_table_is_what_the_command_prints():
         row = next((r for r in README.splitlines() if r.startswith(f"| {stage} |")), None)
         assert row is not None, f"README has no cost row for stage {stage}"
         assert params in row and macs in row, (row, params, macs)
+
+
+#: the regimes of the README's "Does FoP-ASM help?", in its order (issue #18's core tables)
+CORE_RESULTS = ("ablation_core_seg.json", "ablation_core_seg_bands.json", "ablation_core_sod_sai_strong.json",
+                "ablation_core_sod_fs.json")
+
+
+def test_readme_core_effects_table_is_what_the_results_files_say():
+    sys.path.insert(0, str(ROOT / "examples"))
+    import plot_core_effects
+
+    files = [ROOT / "examples" / "results" / name for name in CORE_RESULTS]
+    table = plot_core_effects.summary(files)
+    assert table in README, "README's core-effects table differs from plot_core_effects.py --markdown:\n" + table
+    for path in files:  # each regime is one a comparison can read: CMNeXt clearly learns the task
+        data = json.loads(path.read_text())
+        metric = plot_core_effects.HEADLINE[data["task"]]
+        base = data["rows"]["cmnext"]["metrics"]
+        chance = data["chance"]
+        if metric == "mIoU":
+            miou = sum(base["mIoU"]) / len(base["mIoU"])
+            assert miou > chance["chance_mIoU"] + 10, path.name
+            if data["scene"] == "bands":  # the harder set: CMNeXt between 50 and 80, room to improve
+                assert 50 < miou < 80, (path.name, miou)
+        else:
+            assert sum(base["MAE"]) / len(base["MAE"]) <= 0.6 * chance["chance_MAE"], path.name
+            assert sum(base["maxF"]) / len(base["maxF"]) >= chance["chance_maxF"] + 0.2, path.name
+        assert all(len(data["rows"][r]["seeds"]) >= 5 for r in plot_core_effects.ROWS + ("cmnext",)), path.name
