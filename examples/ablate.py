@@ -88,13 +88,17 @@ def _datasets(script: Any, args: argparse.Namespace, runtime: Any, split: str) -
     return train, evaluation, num_views, num_classes
 
 
+def _base(dataset: Any) -> Any:
+    """The dataset itself, or the one a holdout ``Subset`` takes its samples from."""
+    return dataset.dataset if hasattr(dataset, "indices") else dataset
+
+
 def _paired_augmentation(train: Any, seed: int) -> None:
     """Give the training transform a generator of its own: the draws then depend on the seed and the
     data order only, not on how much of torch's global RNG the model's dropout used."""
     import torch
 
-    base = train.dataset if hasattr(train, "indices") else train
-    transform = getattr(base, "transform", None)
+    transform = getattr(_base(train), "transform", None)
     if transform is not None and hasattr(transform, "generator"):
         transform.generator = torch.Generator().manual_seed(seed)
 
@@ -152,7 +156,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     task = (script.SODTask(args.num_figures) if spec["task"] == "sod"
             else script.SegTask(num_classes, args.num_figures))
     t0 = time.time()
-    inference = script.inference_config(args, train.dataset if hasattr(train, "indices") else train)
+    inference = script.inference_config(args, _base(train))
     result = engine.fit(args, model, train, evaluation, task, runtime, inference)  # what predict_lfx.py reads
     metrics = {k: float(v) for k, v in result["metrics"].items() if isinstance(v, (int, float))}
     records = [json.loads(line) for line in (Path(args.out) / "metrics.jsonl").read_text().splitlines() if line]

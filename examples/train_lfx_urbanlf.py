@@ -44,8 +44,8 @@ from fopasm.lightfield import VIEW_SETS
 #: The main job's synthetic scenes (``--scene default``, ``lfx.scenes.SEG_SCENES``): camouflaged (the center
 #: view is one texture, so it shows nothing of the objects), the background plane at 0.5-1 px/view and 1-3
 #: objects 2.5-5.5 px/view nearer, one object class.
-SCENE = dict(SEG_SCENES["default"].render)
-SYN_TYPES = SCENE.pop("num_types")  # object types: classes = background + hidden object
+SCENE = SEG_SCENES["default"].scene_options
+SYN_TYPES = SEG_SCENES["default"].num_types  # object types: classes = background + hidden object
 SYN_CLASSES = SEG_SCENES["default"].classes
 # Recipes: real data follows CMNeXt/CMX on UrbanLF (architecture.md §3.4, §7.6); the synthetic one is
 # sized to finish on 2 CPU cores in under 10 minutes, from random initialisation.
@@ -54,8 +54,9 @@ REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr
 SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 10, "batch_size": 8, "lr": 1e-3, "warmup": 40,
              "eval_every": 2, "num_samples": 320}
 
-MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread): 241 s after a 63 s install, val mIoU
-    85.92 against an all-background level of 40.16; --model center, same budget: 40.43."""
+MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread), commit a36774d: 248 s, val mIoU
+    85.12 against an all-background level of 40.16. Seeds 0-2 (commit 01fcafd): LFX 85.63, --model cmnext
+    85.95, --model center 40.28 (README)."""
 
 EPILOG = f"""recipes (flags left unset take these):
   real data (--data-root): MiT-{REAL['variant']} (pass --pretrained mit_b2.pth), {REAL['size'][0]}x{REAL['size'][1]}
@@ -164,11 +165,10 @@ def build_datasets(args: argparse.Namespace, runtime: engine.Runtime) -> tuple[D
         n_val = max(4, args.num_samples // 4)
         size = tuple(args.size)
         spec = SEG_SCENES[args.scene]
-        scene = {k: v for k, v in spec.render.items() if k != "num_types"}
         root = engine.synthetic_root(
             args, runtime, "urbanlf", {"train": args.num_samples, "val": n_val}, size,
             lambda r, splits, sz, seed: write_urbanlf(r, splits, size=sz, seed=seed, **spec.render),
-            tag=f"types{spec.num_types}-{engine.scene_tag(scene)}")
+            tag=f"types{spec.num_types}-{engine.scene_tag(spec.scene_options)}")
         num_classes = 1 + spec.num_types
         # zoom 1-1.5x, crop back to the rendered size and h-flip: without it the model memorises the
         # training scenes' textures and stays at chance on new ones

@@ -26,6 +26,11 @@ class SceneSpec:
     def num_types(self) -> int:
         return len(self.classes) - 1
 
+    @property
+    def scene_options(self) -> dict[str, Any]:
+        """``render`` without ``num_types``: the options that shape a scene (the cache key's part)."""
+        return {k: v for k, v in self.render.items() if k != "num_types"}
+
 
 SEG_SCENES = {
     # the main job's scenes (its cache key and numbers predate the registry and are unchanged)
