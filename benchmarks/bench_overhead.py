@@ -1,7 +1,7 @@
 """What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
-        [--variant b2] [--batch 1] [--name overhead]
+        [--variant b2] [--batch 1] [--compile] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
@@ -9,6 +9,8 @@ models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits bo
 ``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
 warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
 set's high-water mark above the one before the run (see ``_common.peak_memory_of``).
+``--compile`` times both models under ``torch.compile`` (inductor; compiled in the warm-up runs, eval and
+training graphs each once) instead of eagerly, and skips peak memory.
 Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios.
 """
 
@@ -93,6 +95,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
+    parser.add_argument("--compile", action="store_true",
+                        help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
                         help="only print the peak memory of this model (lfx-ckpt: FoPASM(checkpoint=True)) for --mode "
                              "in this process; run it with MALLOC_MMAP_THRESHOLD_=65536 MALLOC_TRIM_THRESHOLD_=0 as the "
@@ -110,6 +114,7 @@ def main() -> None:
     params = {n: sum(p.numel() for p in m.parameters()) for n, m in models.items()}
     macs = {n: count_macs(m, x) for n, m in models.items()}
     print("params", params, "MACs", macs, flush=True)
+    runs = {n: torch.compile(m) for n, m in models.items()} if args.compile else models
 
     def forward(model):
         def run():
@@ -117,15 +122,16 @@ def main() -> None:
                 model.eval()(x)
         return run
 
-    fwd = time_alternating({n: forward(m) for n, m in models.items()}, repeats=args.repeats,
+    fwd = time_alternating({n: forward(m) for n, m in runs.items()}, repeats=args.repeats,
                            warmup=args.warmup, device=device)
     print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
     train = None
     if not args.no_train:
-        train = time_alternating({n: train_step_fn(m, x, target) for n, m in models.items()},
+        train = time_alternating({n: train_step_fn(m, x, target) for n, m in runs.items()},
                                  repeats=args.repeats, warmup=args.warmup, device=device)
         print("train", {n: v["median"] for n, v in train.items()}, flush=True)
-    memory = {n: {mode: peak_memory(n, mode, args) for mode in ("forward", "train_step")} for n in models}
+    memory = None if args.compile else \
+        {n: {mode: peak_memory(n, mode, args) for mode in ("forward", "train_step")} for n in models}
     print("memory", memory, flush=True)
 
     def pct(a, b):
@@ -153,15 +159,15 @@ def main() -> None:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])
         rows.append(paired_row("training step", ratios["train"]))
-    for mode in ("forward", "train_step"):
+    for mode in ("forward", "train_step") if memory else ():
         rows.append([f"peak memory above weights and state, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
                      f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])
     info = machine(args.threads)
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
           f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch {args.batch}, device {args.device}, "
-          f"{args.threads} thread(s); latencies are medians of {args.repeats} alternating runs after "
-          f"{args.warmup} warm-up run(s); the per-round ratios pair each LFX run with the CMNeXt run beside "
-          f"it.\n\n"
+          f"{args.threads} thread(s){', both models under torch.compile (inductor)' if args.compile else ''}; "
+          f"latencies are medians of {args.repeats} alternating runs after {args.warmup} warm-up run(s); the "
+          f"per-round ratios pair each LFX run with the CMNeXt run beside it.\n\n"
           + markdown_table(["", f"CMNeXt-{args.variant.upper()}", f"LFX-{args.variant.upper()}", "LFX vs CMNeXt"], rows)
           + f"\n\nMachine: `{info}`\n")
     print(write_results(args.name, md, {"machine": info, "params": params, "macs": macs, "forward": fwd,
