@@ -195,13 +195,28 @@ def test_dropout_drops_the_residual_at_rate_p():
     assert torch.equal(block.eval()(x, y).aux, block(x, y).aux)  # eval: no dropout, deterministic
 
 
+def _nhwc(t):
+    """Whether the channels of each pixel are contiguous in memory (``(..., c, h, w)`` maps)."""
+    return t.movedim(-3, -1).is_contiguous()
+
+
+@pytest.mark.parametrize("center_cl", [True, False])
 @pytest.mark.parametrize("options", ABLATIONS[:6])
-def test_channels_last_inputs_give_the_same_result(options):
-    """NHWC stage layouts (wrap hands them over as permuted views): same values, no layout assumption."""
+def test_channels_last_inputs_give_the_same_result(options, center_cl):
+    """NHWC stage layouts (wrap hands them over as permuted views; in LFX NHWC views beside an NCHW
+    center): same values, no layout assumption; the outputs and aux's gradient in the inputs' layouts."""
     block = randomize(FoPASM(16, drop=0.0, **options), 1).train()
-    x, y = torch.randn(2, 16, 5, 7), torch.randn(2, 3, 16, 5, 7)
-    x_cl = x.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)
+    g = torch.Generator().manual_seed(0)  # (float32 sums in another order: seeded, so a run is reproducible)
+    x, y = torch.randn(2, 16, 5, 7, generator=g), torch.randn(2, 3, 16, 5, 7, generator=g)
+    x_cl = x.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2) if center_cl else x
     y_cl = y.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    dropping = randomize(FoPASM(16, **options), 1).train()  # (dropout masks take the layout of what they mask)
+    y_leaf, grads = y_cl.clone().requires_grad_(), []
+    y_leaf.register_hook(grads.append)  # the gradient as it arrives (.grad is copied into the leaf's layout)
+    out = dropping(x_cl, y_leaf)
+    assert (_nhwc(out.center), _nhwc(out.aux)) == (center_cl, True)
+    (out.center.sum() + out.aux.sum() + out.reg_loss).backward()
+    assert _nhwc(grads[0]), grads[0].stride()
     got, want = block_grads(block, x_cl, y_cl)[1], block_grads(block, x, y)[1]
     assert_all_close(got[:2], want[:2], rtol=1e-5, atol=1e-6)
     # Parameter gradients are float32 sums over every pixel, accumulated in another order per layout

@@ -9,16 +9,18 @@ The same equations as the block-by-block Functions of :mod:`fopasm._ops` and :mo
     r* = {X_c, r_2..r_S};  r^S = W_up^S (W_down^S r* + b_down^S) + b_up^S
     X^ = X + gamma * Dropout(r^S);  L_reg = ||r* - r^S||^2 / (S*C*H*W)
 
-Every GEMM is one call with its bias as the accumulator: on NHWC (channels-last) views, as CMNeXt's
-hub hands them over, one ``addmm`` over all pixel tokens, whose weight gradient is one GEMM too, and
-the chain stays NHWC; on NCHW views a batched ``baddbmm`` with the weights broadcast over the views
-(a view, no copy). The weights are read from the convolutions' 4-d weights by ``flatten`` (whose
-gradient is a view too); the centers and the auxiliary views go through the subspace as one batch
-(centers first, so the auxiliary views and their gradients stay one contiguous block), and each
-weight enters the graph once. No pixel-block loops: one block at
-MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23 and 71 on
-the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is at
-least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
+The views are handled as pixel tokens, rows of channels. NHWC (channels-last) views, as CMNeXt's hub
+hands them over, are one ``(b*a*n, c)`` matrix, a view: every GEMM is one ``addmm`` over all tokens
+with its bias as the accumulator (its weight gradient one GEMM too), every reduction over channels
+runs along contiguous memory, and the chain stays a chain of 2-d matrices, so Python and autograd
+handle few views. NCHW views are ``(b*a, n, c)`` views with the pixels contiguous, and each GEMM a
+batched ``baddbmm`` with the weights broadcast over the views (a view, no copy). The weights are read
+from the convolutions' 4-d weights by ``flatten`` (whose gradient is a view too); the centers and the
+auxiliary views go through the subspace as one batch (centers first, so the auxiliary views and their
+gradients stay one contiguous block), and each weight enters the graph once. No pixel-block loops:
+one block at MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23
+and 71 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
+at least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
 up against the blocked one is memory and arithmetic: autograd keeps the residuals ``r`` of every
 view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
 saves no copy of the input.
@@ -29,7 +31,7 @@ slower and ``bernoulli_`` is slow: the log-sum-exp's inputs are floored 80 below
 masks (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views). Elsewhere it is
 ``torch.logsumexp`` and ``torch.native_dropout`` (one fused kernel).
 
-Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1, any strides.
+Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); outputs in the inputs' layouts.
 """
 
 from __future__ import annotations
@@ -48,14 +50,34 @@ __all__ = ["flat_block"]
 CPU_STEPS = True
 
 
-def _tokens(x: Tensor) -> Tensor | None:
-    """``x`` (``(B, c, n)``) as its ``(B*n, c)`` matrix of pixel tokens (a view) if its memory is NHWC, else None."""
-    t = x.transpose(-1, -2)
-    return t.reshape(-1, x.shape[-2]) if t.is_contiguous() and x.numel() else None
+def _token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor]:
+    """The views as pixel tokens, rows of channels: ``x`` of the auxiliary views, ``x1`` of the centers.
+
+    NHWC (channels-last) aux, as CMNeXt's hub hands it over: one ``(b*a*n, c)`` matrix, a view, and
+    the centers' ``(b*n, c)`` in that layout (a copy if they are NCHW). Otherwise ``(b*a, n, c)`` and
+    ``(b, n, c)`` views of the NCHW maps, the pixels contiguous (their GEMMs run batched in that layout).
+    """
+    c = aux.shape[2]
+    t = aux.permute(0, 1, 3, 4, 2)
+    if t.is_contiguous() and (aux.numel() or center.permute(0, 2, 3, 1).is_contiguous()):
+        return t.reshape(-1, c), center.permute(0, 2, 3, 1).reshape(-1, c)
+    return aux.flatten(-2).flatten(0, 1).transpose(-1, -2), center.flatten(-2).transpose(-1, -2)
+
+
+def _to_maps(t: Tensor, *shapes: torch.Size) -> tuple[Tensor, ...]:
+    """Tokens of :func:`_token_views` (either form), stacked as in :func:`_cat_views`, as maps of ``shapes``.
+
+    Views, no copies; split in memory order, so each map's gradient comes back in its layout.
+    """
+    if t.dim() == 3:  # (views, n, c) with the pixels contiguous: NCHW
+        parts = t.transpose(-1, -2).split([s.numel() // s[-3] // s[-2] // s[-1] for s in shapes])
+        return tuple(p.reshape(s) for p, s in zip(parts, shapes))
+    parts = t.split([s.numel() // s[-3] for s in shapes])  # token rows: NHWC
+    return tuple(p.view(*s[:-3], *s[-2:], s[-3]).movedim(-1, -3) for p, s in zip(parts, shapes))
 
 
 def _dense(*ts: Tensor) -> tuple[Tensor, ...]:
-    """The tensors as views whose memory order is their index order, if they share an NHWC layout.
+    """The tensors as views whose memory order is their index order, if they share a transposed layout.
 
     An element-wise loss or reduction over such views hands back its gradient in the same layout,
     so nothing upstream copies it into another one.
@@ -65,58 +87,44 @@ def _dense(*ts: Tensor) -> tuple[Tensor, ...]:
     return ts
 
 
-def _gemm(w: Tensor, x: Tensor, b: Tensor | None, tokens: bool | None = None) -> Tensor:
-    """``w @ x + b`` over ``x``: ``(B, i, n)``, ``w``: ``(o, i)``, ``b``: ``(o,)`` or ``(B, o, n)`` -> ``(B, o, n)``.
+def _lin(x: Tensor, w: Tensor, b: Tensor | None = None, acc: Tensor | None = None) -> Tensor:
+    """``x @ w^T + b`` (or ``+ acc``) over pixel tokens, ``w``: ``(o, i)``, in the form of ``x``.
 
-    On NHWC (channels-last) ``x`` one GEMM over all ``B*n`` pixel tokens (``addmm``), its result NHWC
-    too, so a chain of them stays in that layout; its weight gradient is one GEMM as well. Otherwise
-    one batched GEMM with ``w`` broadcast over ``B`` and the bias as the accumulator. ``tokens``
-    forces one of the two (for ``x`` of one channel, which is both).
+    Token matrices ``(rows, i)``: one GEMM (``addmm``, the bias or ``acc`` as its accumulator). Batched
+    ``(B, n, i)`` tokens with the pixels contiguous (NCHW): one batched GEMM ``w @ x^T`` with ``w``
+    broadcast over ``B`` (a view, no copy), its result ``(B, n, o)`` in the same layout.
     """
     w = w.to(x.dtype)
-    t = _tokens(x) if tokens is not False else None
-    acc = None if b is None else b.to(x.dtype) if b.dim() == 1 else _tokens(b)
-    if t is not None and (b is None or acc is not None):
-        y = torch.mm(t, w.t()) if acc is None else torch.addmm(acc, t, w.t())
-        return y.view(x.shape[0], x.shape[-1], w.shape[0]).transpose(-1, -2)
-    wb = w.expand(x.shape[0], *w.shape)
+    if x.dim() == 2:
+        if acc is not None:
+            return torch.addmm(acc, x, w.t())
+        return torch.mm(x, w.t()) if b is None else torch.addmm(b.to(x.dtype), x, w.t())
+    wb, xt = w.expand(x.shape[0], *w.shape), x.transpose(-1, -2)
+    if acc is not None:
+        return torch.baddbmm(acc.transpose(-1, -2), wb, xt).transpose(-1, -2)
     if b is None:
-        return torch.bmm(wb, x)
-    return torch.baddbmm(b.to(x.dtype)[:, None] if b.dim() == 1 else b, wb, x)
+        return torch.bmm(wb, xt).transpose(-1, -2)
+    return torch.baddbmm(b.to(x.dtype)[:, None], wb, xt).transpose(-1, -2)
 
 
-def _marker(mk, x: Tensor, x1: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
-    """Phi of every view, ``(b, a, 1 or 2, n)``, from ``x``: ``(b, a, c, n)``, ``x1``: ``(b, 1, c, n)``."""
-    diff = x - x1
+def _marker(mk, d: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
+    """Phi of every view, ``(b, a, n, 1 or 2)``, from ``D = X - X_c``: ``(b, a, n, c)``."""
     if mk.lowpass > 1:  # the low-pass acts on D itself
-        diff = avg_lowpass(diff.unflatten(-1, hw), mk.lowpass).flatten(-2)
-    if diff.dtype == torch.float16 and mk.lse_pool:  # D / tau overflows float16 for |D| > 4.6e3
-        diff = diff.float()
-    pools = [diff.mean(dim=-2, keepdim=True)] if mk.mean_pool else []
+        d = avg_lowpass(d.transpose(-1, -2).unflatten(-1, hw), mk.lowpass).flatten(-2).transpose(-1, -2)
+    if d.dtype == torch.float16 and mk.lse_pool:  # D / tau overflows float16 for |D| > 4.6e3
+        d = d.float()
+    pools = [d.mean(dim=-1, keepdim=True)] if mk.mean_pool else []
     if mk.lse_pool:
-        scaled = diff * (1.0 / mk.tau)
+        scaled = d * (1.0 / mk.tau)
         if cpu:  # exp() never sees an exponent below -80: no subnormal results. In place and outside
             # autograd: a floored term's gradient, its softmax weight, is below e^-80 either way.
             with torch.no_grad():
-                torch.maximum(scaled, scaled.amax(dim=-2, keepdim=True).add_(_EXP_FLOOR), out=scaled)
-        lse = torch.logsumexp(scaled, dim=-2, keepdim=True)
+                torch.maximum(scaled, scaled.amax(dim=-1, keepdim=True).add_(_EXP_FLOOR), out=scaled)
+        lse = torch.logsumexp(scaled, dim=-1, keepdim=True)
         if mk.mean_pool and mk.merge == "add":
             return torch.add(pools[0], lse, alpha=mk.tau)  # A + P in one step
         pools.append(lse * mk.tau)
-    return pools[0] if len(pools) == 1 else torch.cat(pools, dim=-2)
-
-
-def _hidden(mk, x: Tensor, phi: Tensor) -> Tensor:
-    """``h = W_down([W_q Phi + b_q, X]) + b_down`` as three GEMMs, no concatenation: ``(b*a, hid, n)``.
-
-    (The blocked path folds ``W_q`` into ``W_down``; here that would cost more operators than the
-    ``embed_dim``-channel ``Z`` costs arithmetic.)
-    """
-    c, d = x.shape[-2], mk.embed_dim
-    w_z, w_x = mk.down.weight.flatten(1).split([d, c], dim=1)
-    tokens = _tokens(x) is not None  # Z in the layout of X
-    z = _gemm(mk.proj.weight.flatten(1), phi.flatten(0, 1).to(x.dtype), mk.proj.bias, tokens)  # W_q Phi + b_q
-    return _gemm(w_x, x, _gemm(w_z, z, mk.down.bias))
+    return pools[0] if len(pools) == 1 else torch.cat(pools, dim=-1)
 
 
 class _MaskedUpdate(torch.autograd.Function):
@@ -124,7 +132,7 @@ class _MaskedUpdate(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, views: Tensor, r: Tensor, gamma: Tensor, p: float):
-        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=_tokens(r) is not None and r.shape[-1] > 1)
+        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=r.dim() == 3)  # in the layout of r
         keep = keep.to(r.dtype)
         coef = gamma.item() / rate
         ctx.save_for_backward(r, keep)
@@ -152,14 +160,14 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
 
 
 def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
-    """The centers ``x1`` (``(b, c, n)``), then every auxiliary view ``x`` (``(b*a, c, n)``): ``(b + b*a, c, n)``.
+    """The centers' tokens ``x1``, then every auxiliary view's ``x``, in their form and layout.
 
-    Concatenated along the batch, not per sample, so the auxiliary views stay one contiguous block
-    (their gradients too), in the layout of ``x`` (NHWC when ``x`` is).
+    Concatenated along the batch (or the token rows), not per sample, so the auxiliary views stay one
+    contiguous block (their gradients too).
     """
-    if _tokens(x if x.numel() else x1) is not None:  # (no auxiliary view: the layout of the centers)
-        return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
-    return torch.cat([x1, x])
+    if x.dim() == 2:
+        return torch.cat([x1, x])
+    return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
 
 
 def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -169,23 +177,31 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     """
     mk, sub = block.marker, block.subspace
     b, a, c, hh, ww = aux.shape
+    n = hh * ww
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
-    x, x1 = aux.flatten(-2).flatten(0, 1), center.flatten(-2)  # (b*a, c, n), (b, c, n)
-    phi = _marker(mk, x.unflatten(0, (b, a)), x1.unsqueeze(1), (hh, ww), cpu)  # (b, a, 1 or 2, n)
-    h = _hidden(mk, x, phi)  # (b*a, hid, n)
-    r = _gemm(mk.up.weight.flatten(1), mk.act(h), mk.up.bias)  # (b*a, c, n)
+    x, x1 = _token_views(center, aux)  # (b*a*n, c) and (b*n, c), or (b*a, n, c) and (b, n, c)
+    # D = X - X_c on views in memory order, so that X_c's gradient (a sum over the views) comes back in
+    # the centers' layout
+    xv, x1v = x.view(b, a, n, c), x1.view(b, 1, n, c)
+    xd, x1d = _dense(xv, x1v)
+    d = xd - x1d if xd is xv else (xd - x1d).transpose(-1, -2)
+    phi = _marker(mk, d, (hh, ww), cpu)  # (b, a, n, 1 or 2)
+    # h = W_down([W_q Phi + b_q, X]) + b_down as three GEMMs, no concatenation (the blocked path folds
+    # W_q into W_down; here that would cost more operators than the embed_dim-channel Z costs arithmetic)
+    w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
+    z = _lin(phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype), mk.proj.weight.flatten(1), mk.proj.bias)
+    h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias))
+    r = _lin(mk.act(h), mk.up.weight.flatten(1), mk.up.bias)  # the angular residual of every aux view
     p = sub.drop.p if sub.training else 0.0
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
-        return center, _update(x, r, sub.gamma, p, cpu).reshape(aux.shape), None
-    r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view: (b + b*a, c, n)
-    w_d, w_u = sub.down.weight.flatten(1), sub.up.weight.flatten(1)
-    r_proj = _gemm(w_u, _gemm(w_d, r_star, sub.down.bias), sub.up.bias)  # r^S of every view
+        return center, _to_maps(_update(x, r, sub.gamma, p, cpu), aux.shape)[0], None
+    r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view, the centers first
+    r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias), sub.up.weight.flatten(1), sub.up.bias)
     views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
-    center_hat, aux_hat = _update(views, r_proj, sub.gamma, p, cpu).split([b, b * a])  # one gradient op
+    center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu), center.shape, aux.shape)
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
     # on the same strides as without the block.
-    center_hat = like_layout(center_hat, x1).reshape(center.shape)
-    aux_hat = aux_hat.reshape(aux.shape)
+    center_hat = like_layout(center_hat.flatten(-2), center.flatten(-2)).reshape(center.shape)
     if block.reg is None:
         return center_hat, aux_hat, None
     # ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast)

@@ -133,6 +133,13 @@ def _pixel_blocks(n: int, rows: int) -> list[slice]:
     return [slice(i, min(i + step, n)) for i in range(0, n, step)]
 
 
+def _empty(shape: torch.Size, dtype: torch.dtype, device: torch.device, cl: bool) -> Tensor:
+    """An uninitialized ``(..., c, n)`` tensor, channels-last (the last two dims swapped in memory) if ``cl``."""
+    if cl:
+        return torch.empty((*shape[:-2], shape[-1], shape[-2]), dtype=dtype, device=device).transpose(-1, -2)
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
 def _diff(x: Tensor, x1: Tensor | None) -> Tensor:
     return x - x1 if x1 is not None else x.clone()
 
@@ -169,6 +176,7 @@ def _pool_grads(x, x1: Tensor | None, lse: Tensor | None, tau: float, grad_a: Te
     """
     c, n = x.shape[-2:]
     dt = (grad_p if grad_p is not None else grad_a if grad_a is not None else grad_h).dtype
+    cl = x.cl if hasattr(x, "cl") else channels_last(x)  # dL/dx in the layout of x
     grad_ws = []
 
     def block(b: slice) -> tuple[Tensor | None, Tensor | None]:
@@ -188,15 +196,15 @@ def _pool_grads(x, x1: Tensor | None, lse: Tensor | None, tau: float, grad_a: Te
             return None, gx1
         gd = gd.to(dt)
         gx = proj_add_(gd, w_t, grad_h[..., b]) if w_t is not None and gd.stride(-2) != 0 else \
-            (proj(w_t, grad_h[..., b], out=gd) if w_t is not None else gd)
+            (proj(w_t, grad_h[..., b], out=gd, cl=cl) if w_t is not None else gd)
         return gx, gx1
 
     blocks = _pixel_blocks(n, math.prod(x.shape[:-1]))
     if len(blocks) == 1:
         gx, gx1 = block(blocks[0])
-        gx = gx.expand(x.shape).contiguous() if gx is not None and gx.stride(-2) == 0 else gx
+        gx = _empty(x.shape, dt, x.device, cl).copy_(gx) if gx is not None and gx.stride(-2) == 0 else gx
     else:
-        gx = torch.empty(x.shape, dtype=dt, device=x.device) if need_x else None
+        gx = _empty(x.shape, dt, x.device, cl) if need_x else None
         gx1 = torch.empty((x.shape[0], *x.shape[2:]), dtype=dt, device=x.device) if need_x1 and x1 is not None \
             else None
         for b in blocks:  # each block's result is written while it is still in cache
