@@ -12,9 +12,10 @@ differ in how they walk memory:
 
 ``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^17 elements
 (512 KiB in float32): from there on the blocked path's factored residuals (fewer multiply-accumulates,
-no residual kept) beat the flat path's fewer dispatches (1.2-1.3x at 2^18 elements, 1.3-2.1x at
-LFX-B2's 480x640 stages); below it the flat path is faster (0.65-0.95x of the blocked path's time at
-the main job's stages 2-4; ``benchmarks/results/paths_cpu.md``, measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
+no residual kept) beat the flat path's fewer dispatches (flat/blocked 1.4x forward and level in forward
++ backward at 2^18 elements, 1.0-2.1x at LFX-B2's 480x640 stages); below it the flat path is faster
+(0.35-0.75x of the blocked path's time at the main job's stages 2-4; ``benchmarks/results/paths_cpu.md``,
+measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
 """
 
 from __future__ import annotations
