@@ -38,7 +38,7 @@ def machine(threads: int) -> dict:
     except OSError:
         pass
     info["other_heavy_processes"] = heavy_processes()
-    # The allocator's settings change how often fresh tensors fault their pages in (see the README)
+    # glibc's allocator settings change how often fresh tensors fault their pages in: record them if set
     allocator = {k: v for k, v in os.environ.items() if k.startswith("MALLOC_") or k == "LD_PRELOAD"}
     if allocator:
         info["allocator_env"] = allocator
