@@ -58,9 +58,9 @@ def _token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor]:
     ``(b, n, c)`` views of the NCHW maps, the pixels contiguous (their GEMMs run batched in that layout).
     """
     c = aux.shape[2]
-    t = aux.permute(0, 1, 3, 4, 2)
-    if t.is_contiguous() and (aux.numel() or center.permute(0, 2, 3, 1).is_contiguous()):
-        return t.reshape(-1, c), center.permute(0, 2, 3, 1).reshape(-1, c)
+    t, t1 = aux.permute(0, 1, 3, 4, 2), center.permute(0, 2, 3, 1)
+    if t.is_contiguous() and (aux.numel() or t1.is_contiguous()):
+        return t.reshape(-1, c), t1.reshape(-1, c)
     return aux.flatten(-2).flatten(0, 1).transpose(-1, -2), center.flatten(-2).transpose(-1, -2)
 
 

@@ -36,6 +36,11 @@ def channels_last(x: Tensor) -> bool:
     return x.shape[-1] > 1 and x.shape[-2] > 1 and x.stride(-2) == 1
 
 
+def input_layout(x) -> bool:
+    """:func:`channels_last` of a block's input ``x``: a tensor, or a :class:`~fopasm._update.RebuiltInput`."""
+    return x.cl if hasattr(x, "cl") else channels_last(x)
+
+
 def like_layout(t: Tensor, x: Tensor | bool) -> Tensor:
     """``t`` in the memory layout of ``x`` (or channels-last if ``x is True``), a copy only when they differ."""
     cl = x if isinstance(x, bool) else channels_last(x)
@@ -176,7 +181,7 @@ def _pool_grads(x, x1: Tensor | None, lse: Tensor | None, tau: float, grad_a: Te
     """
     c, n = x.shape[-2:]
     dt = (grad_p if grad_p is not None else grad_a if grad_a is not None else grad_h).dtype
-    cl = x.cl if hasattr(x, "cl") else channels_last(x)  # dL/dx in the layout of x
+    cl = input_layout(x)  # dL/dx in the layout of x
     grad_ws = []
 
     def block(b: slice) -> tuple[Tensor | None, Tensor | None]:
@@ -283,7 +288,7 @@ class MarkerHidden(torch.autograd.Function):
         grad_a = grad_phi[..., :1, :] if ctx.mean_pool else None
         grad_p = (grad_phi[..., -1:, :] if ctx.cat else grad_phi) if ctx.lse_pool else None
         if need_x or need_x1 or need_w:  # dL/dX = dL/dD + w_x^T dL/dh in one buffer, and dL/dw_x, in one pass
-            x1 = like_layout(x1, x.cl if ctx.link is not None else channels_last(x))
+            x1 = like_layout(x1, input_layout(x))
             grad_x, grad_x1, grad_w_x = _pool_grads(x, x1.unsqueeze(1), lse, ctx.tau, grad_a, grad_p, w_x.t(),
                                                     grad_h, need_x=need_x, need_x1=need_x1, need_w=need_w)
         grad_w_phi = torch.matmul(grad_h, phi.transpose(-1, -2).to(dt)).sum((0, 1)) if ctx.needs_input_grad[3] else None
