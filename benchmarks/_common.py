@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import time
@@ -42,7 +45,43 @@ def machine(threads: int) -> dict:
     allocator = {k: v for k, v in os.environ.items() if k.startswith("MALLOC_") or k == "LD_PRELOAD"}
     if allocator:
         info["allocator_env"] = allocator
+    if _STEADY_ALLOCATOR:
+        info["allocator"] = _STEADY_ALLOCATOR
     return info
+
+
+_STEADY_ALLOCATOR: list[str] = []
+
+
+def steady_allocator() -> bool:
+    """Keep glibc from handing freed memory back to the system, as it settles inside a whole model.
+
+    A block timed on its own, in a small process, frees its few large temporaries at the top of the
+    heap; glibc trims them and the next call faults every page in again (about 800 minor page faults
+    per call of a block at the main job's stage 1 on the flat path). Inside LFX or CMNeXt the heap is
+    larger and glibc's dynamic thresholds settle: a warm forward or training step faults no pages
+    (``minor_faults`` in the results). This sets the trim threshold to 1 GiB and the mmap threshold to
+    its maximum, 32 MiB (``mallopt``, process-wide), so a block alone runs as it does in a model.
+    Returns False where there is no glibc.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        mallopt = libc.mallopt if libc is not None else None
+    except (OSError, AttributeError):
+        return False
+    if mallopt is None:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    ok = bool(mallopt(m_trim_threshold, 1 << 30)) and bool(mallopt(m_mmap_threshold, 32 << 20))
+    if ok and not _STEADY_ALLOCATOR:
+        _STEADY_ALLOCATOR.append("glibc mallopt: M_TRIM_THRESHOLD 1 GiB, M_MMAP_THRESHOLD 32 MiB")
+    return ok
+
+
+def minor_faults() -> int:
+    """Minor page faults of this process so far (``getrusage``): pages faulted in, e.g. by fresh tensors."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 def heavy_processes(min_cpu: float = 20.0) -> list[str]:
@@ -69,23 +108,27 @@ def time_alternating(fns: dict[str, Callable[[], object]], *, repeats: int = 5, 
     """Run the candidates in turn, rotating the order each round (a, b, c; b, c, a; ...), so machine
     noise and cache state hit all of them alike.
 
-    Returns per name the median, min and all timings in seconds.
+    Returns per name the median, min and all timings in seconds, and ``faults``, the median number of
+    minor page faults per run (:func:`minor_faults`).
     """
     device = device or torch.device("cpu")
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
+    faults: dict[str, list[int]] = {name: [] for name in fns}
     names = list(fns)
     for r in range(repeats):
         for name in names[r % len(names):] + names[:r % len(names)]:
             fn = fns[name]
             sync(device)
-            t0 = time.perf_counter()
+            f0, t0 = minor_faults(), time.perf_counter()
             fn()
             sync(device)
             times[name].append(time.perf_counter() - t0)
-    return {name: {"median": statistics.median(t), "min": min(t), "all": t} for name, t in times.items()}
+            faults[name].append(minor_faults() - f0)
+    return {name: {"median": statistics.median(t), "min": min(t), "all": t, "faults": statistics.median(faults[name])}
+            for name, t in times.items()}
 
 
 def markdown_table(header: list[str], rows: list[list]) -> str:

@@ -2,20 +2,25 @@
 
     python benchmarks/bench_paths.py [--repeats 30] [--device cpu] [--name paths_cpu]
 
-One block in training mode (dropout 0.1, gamma 0.1), forward and forward + backward, at the stage
-shapes of the main job (MiT-B0, 64x64 input, batch 8, 5 views: the views channels-last as CMNeXt's
-hub hands them over) and of LFX-B2 at 480x640 (batch 1), timed ``flat`` against ``blocked`` in
-alternation (medians and minima of ``--repeats`` rounds). ``auto`` picks the blocked path on the CPU
-above 2^17 aux elements (``fopasm._impl``); the table shows what that choice gains at each shape.
-Writes results/<name>.{md,json}.
+One block (gamma 0.1) in inference (eval, no grad) and in training (dropout 0.1): forward, and
+forward + backward, at the stage shapes of the main job (MiT-B0, 64x64 input, batch 8, 5 views: the
+views channels-last as CMNeXt's hub hands them over) and of LFX-B2 at 480x640 (batch 1), timed ``flat``
+against ``blocked`` in alternation (medians and minima of ``--repeats`` rounds, and the minor page faults
+per call). ``auto`` is the path ``fopasm._impl`` picks on the CPU (blocked above 2^17 aux elements in
+inference, above 2^19 with grad on); the table shows what that choice gains at each shape.
+
+glibc is kept from trimming the heap (``_common.steady_allocator``): alone in a small process a block's
+fresh temporaries fault their pages in on every call, which inside a whole model they do not
+(``--default-allocator`` measures that case). Writes results/<name>.{md,json}.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 import torch
-from _common import machine, markdown_table, sync, time_alternating, write_results
+from _common import machine, markdown_table, steady_allocator, sync, time_alternating, write_results
 
 import fopasm
 from fopasm._impl import use_blocked
@@ -27,11 +32,15 @@ SHAPES = [("main job, stage 1", 32, 16, 16, 8), ("main job, stage 2", 64, 8, 8, 
           ("B2 480x640, stage 3", 320, 30, 40, 1), ("B2 480x640, stage 4", 512, 15, 20, 1)]
 
 
-def runner(block, center, aux, impl: str, backward: bool):
+MODES = ("inference", "forward", "forward + backward")  # eval and no grad; training with grad on
+
+
+def runner(block, center, aux, impl: str, mode: str):
     def run():
-        with fopasm.impl(impl):
+        block.train(mode != "inference")
+        with fopasm.impl(impl), torch.no_grad() if mode == "inference" else contextlib.nullcontext():
             out = block(center, aux)
-            if backward:
+            if mode == "forward + backward":
                 (out.center.sum() + out.aux.sum() + out.reg_loss).backward()
     return run
 
@@ -42,7 +51,11 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--name", default="paths_cpu")
     parser.add_argument("--views", type=int, default=5)
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's allocator as it is (a block alone then faults its temporaries in)")
     args = parser.parse_args()
+    if not args.default_allocator:
+        steady_allocator()
     torch.set_num_threads(1)
     device = torch.device(args.device)
     rows, data = [], {}
@@ -52,23 +65,25 @@ def main() -> None:
             block.subspace.gamma.fill_(0.1)
         center = torch.randn(b, c, h, w, device=device, requires_grad=True)
         aux = torch.randn(b, args.views - 1, h, w, c, device=device).permute(0, 1, 4, 2, 3).requires_grad_()
-        auto = "blocked" if use_blocked(device.type, aux.numel(), False) else "flat"
-        for backward in (False, True):
-            mode = "forward + backward" if backward else "forward"
-            t = time_alternating({impl: runner(block, center, aux, impl, backward) for impl in ("flat", "blocked")},
+        for mode in MODES:
+            auto = "blocked" if use_blocked(device.type, aux.numel(), False, grad=mode != "inference") else "flat"
+            t = time_alternating({impl: runner(block, center, aux, impl, mode) for impl in ("flat", "blocked")},
                                  repeats=args.repeats, warmup=3, device=device)
             sync(device)
             flat, blocked = t["flat"]["median"], t["blocked"]["median"]
             rows.append([label, f"{c} x {h}x{w} x {b}", aux.numel(), mode, f"{flat * 1e3:.2f}", f"{blocked * 1e3:.2f}",
                          f"{t['flat']['min'] * 1e3:.2f} / {t['blocked']['min'] * 1e3:.2f}",
-                         f"{flat / blocked:.2f}", auto])
+                         f"{t['flat']['faults']:g} / {t['blocked']['faults']:g}", f"{flat / blocked:.2f}", auto])
             data[f"{label}, {mode}"] = {"aux_elements": aux.numel(), "auto": auto, **t}
             print(rows[-1], flush=True)
+    allocator = "glibc's default allocator" if args.default_allocator else \
+        "glibc kept from trimming the heap, as inside a model (`_common.steady_allocator`)"
     md = (f"# FoP-ASM block: flat vs blocked path ({args.device})\n\n"
-          f"Training mode (dropout 0.1), {args.views} views, 1 thread; medians of {args.repeats} alternating rounds "
-          f"after 3 warm-ups (minima beside them). `auto` is the path `fopasm.impl('auto')` takes at that size.\n\n"
+          f"Inference (eval, no grad) and training (dropout 0.1, grad on), {args.views} views, 1 thread, {allocator}; "
+          f"medians of {args.repeats} alternating rounds after 3 warm-ups (minima beside them), minor page faults per "
+          f"call (medians). `auto` is the path `fopasm.impl('auto')` takes at that size and grad mode.\n\n"
           + markdown_table(["shape", "C x HxW x batch", "aux elements", "", "flat (ms)", "blocked (ms)",
-                            "minima flat / blocked", "flat / blocked", "auto"], rows)
+                            "minima flat / blocked", "page faults flat / blocked", "flat / blocked", "auto"], rows)
           + f"\n\nMachine: `{machine(1)}`\n")
     print(write_results(args.name, md, {"machine": machine(1), "results": data, "args": vars(args)}))
 

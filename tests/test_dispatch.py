@@ -23,8 +23,13 @@ from bench_dispatch import block_counts, build, model_counts  # noqa: E402
 
 
 def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
-    assert use_blocked("cpu", 2**18, False)  # the main job's stage 1 (8 x 4 views, 32 x 16 x 16)
-    assert not use_blocked("cpu", 2**17, False)  # its stage 2 (8 x 4 views, 64 x 8 x 8)
+    # the main job's stage 1 (8 x 4 views, 32 x 16 x 16): blocked in inference, flat in training
+    assert use_blocked("cpu", 2**18, False, grad=False) and not use_blocked("cpu", 2**18, False, grad=True)
+    assert not use_blocked("cpu", 2**17, False, grad=False)  # its stage 2 (8 x 4 views, 64 x 8 x 8)
+    assert use_blocked("cpu", 4 * 512 * 15 * 20, False, grad=True)  # LFX-B2's stage 4 at 480x640, training
+    with torch.no_grad():  # grad defaults to autograd's mode
+        assert use_blocked("cpu", 2**18, False)
+    assert not use_blocked("cpu", 2**18, False)
     assert not use_blocked("cuda", 2**24, False)
     assert not use_blocked("meta", 2**24, False)
     assert not use_blocked("cpu", 2**24, True)

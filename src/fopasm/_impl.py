@@ -11,11 +11,12 @@ differ in how they walk memory:
   the element-wise chains into kernels of its own.
 
 ``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^17 elements
-(512 KiB in float32): from there on the blocked path's factored residuals (fewer multiply-accumulates,
-no residual kept) beat the flat path's fewer dispatches (flat/blocked 1.4x forward and level in forward
-+ backward at 2^18 elements, 1.0-2.1x at LFX-B2's 480x640 stages); below it the flat path is faster
-(0.35-0.75x of the blocked path's time at the main job's stages 2-4; ``benchmarks/results/paths_cpu.md``,
-measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code, forces one.
+(512 KiB in float32) in inference and more than 2^19 with grad on: from there on the blocked path's
+factored residuals (fewer multiply-accumulates, no residual kept) beat the flat path's fewer dispatches;
+below, the flat path is faster. In training the flat path stays ahead longer, since autograd's backward of
+its few operators is cheaper than the blocked path's recomputations (``benchmarks/results/paths_cpu.md``,
+measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code,
+forces one.
 """
 
 from __future__ import annotations
@@ -24,12 +25,15 @@ import contextlib
 import os
 from collections.abc import Iterator
 
+import torch
+
 from ._errors import FoPASMError
 
 __all__ = ["impl", "get_impl"]
 
 IMPLS = ("auto", "flat", "blocked")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
+BLOCKED_MIN_ELEMENTS_GRAD = 1 << 19  # the same with grad on (training)
 _forced: list[str] = []
 
 
@@ -63,11 +67,15 @@ def impl(name: str) -> Iterator[None]:
         _forced.pop()
 
 
-def use_blocked(device_type: str, elements: int, compiling: bool) -> bool:
-    """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked."""
+def use_blocked(device_type: str, elements: int, compiling: bool, grad: bool | None = None) -> bool:
+    """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked.
+
+    ``grad``: whether autograd records the block (default: ``torch.is_grad_enabled()``).
+    """
     if compiling:
         return False
     choice = get_impl()
     if choice == "auto":
-        return device_type == "cpu" and elements > BLOCKED_MIN_ELEMENTS
+        grad = torch.is_grad_enabled() if grad is None else grad
+        return device_type == "cpu" and elements > (BLOCKED_MIN_ELEMENTS_GRAD if grad else BLOCKED_MIN_ELEMENTS)
     return choice == "blocked"
