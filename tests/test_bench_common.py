@@ -11,7 +11,7 @@ import torch
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-from _common import minor_faults, time_alternating  # noqa: E402
+from _common import minor_faults, time_alternating
 
 
 def test_minor_faults_count_fresh_pages():
@@ -35,7 +35,7 @@ def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
     # alone in a small process, faults ~800 pages in per call with glibc's defaults on this project's
     # machine (inside LFX none); with the heap kept it settles at none.
     code = (
-        "import sys, torch, fopasm; sys.path.insert(0, %r)\n"
+        f"import sys, torch, fopasm; sys.path.insert(0, {str(BENCH)!r})\n"
         "from _common import machine, minor_faults, steady_allocator\n"
         "assert steady_allocator()\n"
         "block = fopasm.FoPASM(32, gamma_init=0.1).eval()\n"
@@ -45,7 +45,7 @@ def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
         "    f = minor_faults()\n"
         "    for _ in range(5): block(center, aux)\n"
         "print(minor_faults() - f, machine(1)['allocator'])\n"
-    ) % str(BENCH)
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
     assert int(out[0]) < 100, out
     assert "M_TRIM_THRESHOLD" in out[1]

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import fopasm
 from fopasm import FoPASMError
@@ -93,3 +94,39 @@ def test_lfx_dispatches_at_most_a_fifth_more_than_cmnext_on_the_flat_path():
     for key in ("forward", "forward + backward"):
         assert lfx[key] / cmnext[key] <= 1.2, (key, lfx, cmnext)
 
+
+
+class _GemmShapes(TorchDispatchMode):
+    """The (rows, columns) of every matrix product's result, with its operands' layouts."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.results: list[tuple[str, tuple[int, ...], list]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        if func.overloadpacket.__name__ in ("mm", "addmm", "bmm", "baddbmm"):
+            self.results.append((str(func), tuple(out.shape),
+                                 [(tuple(a.shape), a.stride()) for a in args if isinstance(a, torch.Tensor)]))
+        return out
+
+
+@pytest.mark.parametrize("channels", [32, 64, 160])
+def test_cpu_token_path_computes_no_narrow_gemm(channels):
+    """On the CPU's token path no GEMM, forward or backward, writes fewer than 16 contiguous output columns.
+
+    MKL runs those 3-5x slower than their transposes. At 32 channels the hidden width and the rank are 8,
+    at 64 the rank, at 160 the rank 10: every down-projection and, in backward, every weight gradient of
+    an up-projection would otherwise be one. Matrix-vector products (one row or column) are exempt.
+    """
+    block = fopasm.FoPASM(channels).train()
+    with torch.no_grad():
+        block.subspace.gamma.fill_(0.1)
+    center = torch.randn(2, channels, 8, 8, requires_grad=True)
+    aux = torch.randn(2, 4, 8, 8, channels).permute(0, 1, 4, 2, 3).requires_grad_()  # NHWC views, as in LFX
+    with fopasm.impl("flat"), _GemmShapes() as gemms:
+        out = block(center, aux)
+        (out.center.sum() + out.aux.sum() + out.reg_loss).backward()
+    assert len(gemms.results) >= 12  # six projections, each with its backward
+    narrow = [r for r in gemms.results if min(r[1][-2:]) > 1 and r[1][-1] < 16 <= r[1][-2]]
+    assert not narrow, narrow

@@ -25,11 +25,13 @@ up against the blocked one is memory and arithmetic: autograd keeps the residual
 view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
 saves no copy of the input.
 
-Two steps differ on the CPU in eager mode, where x86 computes subnormal results of ``exp`` up to 70x
-slower and ``bernoulli_`` is slow: the log-sum-exp's inputs are floored 80 below the channel maximum
-(a term below ``e^-80`` of the largest is below float32 resolution), and dropout draws 16-bit keep
-masks (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views). Elsewhere it is
-``torch.logsumexp`` and ``torch.native_dropout`` (one fused kernel).
+Three steps differ on the CPU in eager mode, where x86 computes subnormal results of ``exp`` up to 70x
+slower, ``bernoulli_`` is slow and the BLAS runs GEMMs with few output columns 3-5x slower than their
+transposes: the log-sum-exp's inputs are floored 80 below the channel maximum (a term below ``e^-80``
+of the largest is below float32 resolution), dropout draws 16-bit keep masks
+(:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), and on token matrices no GEMM,
+forward or backward, has fewer than 16 output columns (:func:`_lin`). Elsewhere it is
+``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
 
 Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); outputs in the inputs' layouts.
 """
@@ -48,6 +50,8 @@ __all__ = ["flat_block"]
 #: Use the CPU's own steps (floored log-sum-exp, 16-bit dropout masks) on CPU tensors in eager mode.
 #: ``benchmarks/bench_dispatch.py`` turns it off to count, on a CPU, what every other device runs.
 CPU_STEPS = True
+#: Output (or input) channels below which a token GEMM is narrow for the CPU's BLAS (see :func:`_lin`).
+NARROW = 16
 
 
 def _token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor]:
@@ -87,24 +91,38 @@ def _dense(*ts: Tensor) -> tuple[Tensor, ...]:
     return ts
 
 
-def _lin(x: Tensor, w: Tensor, b: Tensor | None = None, acc: Tensor | None = None) -> Tensor:
+def _lin(x: Tensor, w: Tensor, b: Tensor | None = None, acc: Tensor | None = None, cpu: bool = False) -> Tensor:
     """``x @ w^T + b`` (or ``+ acc``) over pixel tokens, ``w``: ``(o, i)``, in the form of ``x``.
 
     Token matrices ``(rows, i)``: one GEMM (``addmm``, the bias or ``acc`` as its accumulator). Batched
     ``(B, n, i)`` tokens with the pixels contiguous (NCHW): one batched GEMM ``w @ x^T`` with ``w``
     broadcast over ``B`` (a view, no copy), its result ``(B, n, o)`` in the same layout.
+
+    ``cpu``: on token matrices, no GEMM with fewer than :data:`NARROW` output columns, which run 3-5x
+    slower than their transposes in the CPU's BLAS (MKL; 8 columns over 8192 rows: ~0.4 ms against
+    ~0.1 ms), in forward or backward. A narrow output (a down-projection to ``hidden_dim`` or ``rank``
+    channels) is computed transposed, ``(w @ x^T)^T``: a channel-major view whose backward autograd
+    computes in the wide forms too, handing ``x`` its gradient in ``x``'s layout (an ``acc`` must then
+    be such a view). From a narrow input (an up-projection) ``w^T`` enters as a row-major copy, so that
+    autograd computes ``w``'s gradient as ``x^T @ dL/dy``, ``o`` columns wide, not ``(dL/dy^T @ x)^T``.
     """
-    w = w.to(x.dtype)
+    w = w if w.dtype == x.dtype else w.to(x.dtype)
+    b = b if b is None or b.dtype == x.dtype else b.to(x.dtype)
     if x.dim() == 2:
+        o, i = w.shape
+        if cpu and o < NARROW:
+            base = acc.t() if acc is not None else None if b is None else b[:, None]
+            return (torch.mm(w, x.t()) if base is None else torch.addmm(base, w, x.t())).t()
+        wt = w.t().contiguous() if cpu and i < NARROW else w.t()
         if acc is not None:
-            return torch.addmm(acc, x, w.t())
-        return torch.mm(x, w.t()) if b is None else torch.addmm(b.to(x.dtype), x, w.t())
+            return torch.addmm(acc, x, wt)
+        return torch.mm(x, wt) if b is None else torch.addmm(b, x, wt)
     wb, xt = w.expand(x.shape[0], *w.shape), x.transpose(-1, -2)
     if acc is not None:
         return torch.baddbmm(acc.transpose(-1, -2), wb, xt).transpose(-1, -2)
     if b is None:
         return torch.bmm(wb, xt).transpose(-1, -2)
-    return torch.baddbmm(b.to(x.dtype)[:, None], wb, xt).transpose(-1, -2)
+    return torch.baddbmm(b[:, None], wb, xt).transpose(-1, -2)
 
 
 def _marker(mk, d: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
@@ -190,13 +208,14 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     # W_q into W_down; here that would cost more operators than the embed_dim-channel Z costs arithmetic)
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
     z = _lin(phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype), mk.proj.weight.flatten(1), mk.proj.bias)
-    h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias))
-    r = _lin(mk.act(h), mk.up.weight.flatten(1), mk.up.bias)  # the angular residual of every aux view
+    h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
+    r = _lin(mk.act(h), mk.up.weight.flatten(1), mk.up.bias, cpu=cpu)  # the angular residual of every aux view
     p = sub.drop.p if sub.training else 0.0
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
         return center, _to_maps(_update(x, r, sub.gamma, p, cpu), aux.shape)[0], None
     r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view, the centers first
-    r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias), sub.up.weight.flatten(1), sub.up.bias)
+    r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias, cpu=cpu), sub.up.weight.flatten(1),
+                  sub.up.bias, cpu=cpu)
     views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
     center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu), center.shape, aux.shape)
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
