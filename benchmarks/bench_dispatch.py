@@ -166,7 +166,7 @@ def main() -> None:
           f"{h}x{w}, {args.views} views, batch {args.batch}; block in training mode (dropout 0.1); models: forward "
           f"in eval mode without gradients, forward + backward a training forward, cross-entropy + reg_loss "
           f"and its backward. `auto` is what the CPU picks at this size (blocked where an aux map holds over "
-          f"2^17 elements, 2^19 with grad on); CUDA takes the flat path at every size.\n\n"
+          f"2^17 elements, 2^19 in training mode); CUDA takes the flat path at every size.\n\n"
           + markdown_table(["", "forward", "forward + backward", "forward vs CMNeXt", "fwd + bwd vs CMNeXt"], rows)
           + f"\n\nBudget (issue #17, flat path): one block <= {BUDGET['block forward']} forward and "
           f"<= {BUDGET['block forward + backward']} forward + backward; LFX vs CMNeXt <= x{BUDGET['model ratio']:.2f}."

@@ -2,30 +2,34 @@
 
 from __future__ import annotations
 
+import mmap
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
 from _common import minor_faults, time_alternating
 
 
+def _touch_fresh_pages() -> None:
+    """Write to every page of a fresh 16 MiB anonymous mapping: 4096 minor faults of 4 KiB pages."""
+    with mmap.mmap(-1, 16 << 20) as m:
+        for i in range(0, len(m), mmap.PAGESIZE):
+            m[i] = 1
+
+
 def test_minor_faults_count_fresh_pages():
     before = minor_faults()
-    x = torch.empty(1 << 24)  # 64 MiB: above glibc's largest mmap threshold, so a fresh mapping
-    x.fill_(1.0)  # touching it faults its pages in: 16384 of 4 KiB (32 even as 2 MiB huge pages)
-    assert minor_faults() - before >= 32
-    del x
+    _touch_fresh_pages()
+    assert minor_faults() - before >= 8  # 4096 pages of 4 KiB, or 8 huge pages of 2 MiB
 
 
 def test_time_alternating_reports_faults_per_run():
-    out = time_alternating({"touch": lambda: torch.empty(1 << 24).fill_(1.0), "none": lambda: None},
-                           repeats=3, warmup=1)
-    assert out["touch"]["faults"] >= 32 and out["none"]["faults"] == 0
+    out = time_alternating({"touch": _touch_fresh_pages, "none": lambda: None}, repeats=3, warmup=1)
+    assert out["touch"]["faults"] >= 8 and out["none"]["faults"] == 0
     assert len(out["touch"]["all"]) == 3 and out["touch"]["min"] <= out["touch"]["median"]
 
 
@@ -33,7 +37,7 @@ def test_time_alternating_reports_faults_per_run():
 def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
     # In a child process (mallopt is process-wide): a block at the main job's stage 1 on the flat path,
     # alone in a small process, faults ~800 pages in per call with glibc's defaults on this project's
-    # machine (inside LFX none); with the heap kept it settles at none.
+    # machine (inside LFX none); with the heap kept it settles at none (after a few calls: warm-up).
     code = (
         f"import sys, torch, fopasm; sys.path.insert(0, {str(BENCH)!r})\n"
         "from _common import machine, minor_faults, steady_allocator\n"
@@ -41,7 +45,7 @@ def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
         "block = fopasm.FoPASM(32, gamma_init=0.1).eval()\n"
         "center, aux = torch.randn(8, 32, 16, 16), torch.randn(8, 4, 16, 16, 32).permute(0, 1, 4, 2, 3)\n"
         "with torch.no_grad(), fopasm.impl('flat'):\n"
-        "    for _ in range(10): block(center, aux)\n"
+        "    for _ in range(30): block(center, aux)\n"
         "    f = minor_faults()\n"
         "    for _ in range(5): block(center, aux)\n"
         "print(minor_faults() - f, machine(1)['allocator'])\n"

@@ -24,13 +24,10 @@ from bench_dispatch import block_counts, build, model_counts  # noqa: E402
 
 
 def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
-    # the main job's stage 1 (8 x 4 views, 32 x 16 x 16): blocked in inference, flat in training
-    assert use_blocked("cpu", 2**18, False, grad=False) and not use_blocked("cpu", 2**18, False, grad=True)
-    assert not use_blocked("cpu", 2**17, False, grad=False)  # its stage 2 (8 x 4 views, 64 x 8 x 8)
-    assert use_blocked("cpu", 4 * 512 * 15 * 20, False, grad=True)  # LFX-B2's stage 4 at 480x640, training
-    with torch.no_grad():  # grad defaults to autograd's mode
-        assert use_blocked("cpu", 2**18, False)
-    assert not use_blocked("cpu", 2**18, False)
+    # the main job's stage 1 (8 x 4 views, 32 x 16 x 16): blocked in eval mode, flat in training mode
+    assert use_blocked("cpu", 2**18, False) and not use_blocked("cpu", 2**18, False, training=True)
+    assert not use_blocked("cpu", 2**17, False)  # its stage 2 (8 x 4 views, 64 x 8 x 8)
+    assert use_blocked("cpu", 4 * 512 * 15 * 20, False, training=True)  # LFX-B2's stage 4 at 480x640
     assert not use_blocked("cuda", 2**24, False)
     assert not use_blocked("meta", 2**24, False)
     assert not use_blocked("cpu", 2**24, True)
@@ -130,3 +127,25 @@ def test_cpu_token_path_computes_no_narrow_gemm(channels):
     assert len(gemms.results) >= 12  # six projections, each with its backward
     narrow = [r for r in gemms.results if min(r[1][-2:]) > 1 and r[1][-1] < 16 <= r[1][-2]]
     assert not narrow, narrow
+
+
+def test_reentrant_checkpointing_recomputes_the_same_path_and_dropout():
+    """The forward of reentrant checkpointing runs without grad and its recomputation with grad: both take
+    the path of the block's mode (here flat, 2^18 aux elements in training), so the recomputed dropout
+    masks are those of the forward and the gradients are those of the outputs the loss saw."""
+    block = fopasm.FoPASM(32, gamma_init=0.1).train()
+    center = torch.randn(2, 32, 32, 32, requires_grad=True)
+    aux = torch.randn(2, 4, 32, 32, 32, requires_grad=True)  # 2^18 elements
+
+    def grads(run):
+        torch.manual_seed(1)
+        out = run()
+        (out[0].square().sum() + out[1].square().sum() + out[2]).backward()
+        result = [t.detach().clone() for t in out] + [center.grad.clone(), aux.grad.clone()]
+        center.grad = aux.grad = None
+        return result
+
+    plain = grads(lambda: block(center, aux))
+    checkpointed = grads(lambda: torch.utils.checkpoint.checkpoint(block, center, aux, use_reentrant=True))
+    for a, b in zip(plain, checkpointed):
+        torch.testing.assert_close(a, b)

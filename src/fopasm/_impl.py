@@ -11,7 +11,7 @@ differ in how they walk memory:
   the element-wise chains into kernels of its own.
 
 ``auto`` (the default) picks ``blocked`` only on the CPU, for aux tensors of more than 2^17 elements
-(512 KiB in float32) in inference and more than 2^19 with grad on: from there on the blocked path's
+(512 KiB in float32) in eval mode and more than 2^19 in training mode: from there on the blocked path's
 factored residuals (fewer multiply-accumulates, no residual kept) beat the flat path's fewer dispatches;
 below, the flat path is faster. In training the flat path stays ahead longer, since autograd's backward of
 its few operators is cheaper than the blocked path's recomputations (``benchmarks/results/paths_cpu.md``,
@@ -25,7 +25,6 @@ import contextlib
 import os
 from collections.abc import Iterator
 
-import torch
 
 from ._errors import FoPASMError
 
@@ -33,7 +32,7 @@ __all__ = ["impl", "get_impl"]
 
 IMPLS = ("auto", "flat", "blocked")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
-BLOCKED_MIN_ELEMENTS_GRAD = 1 << 19  # the same with grad on (training)
+BLOCKED_MIN_ELEMENTS_TRAIN = 1 << 19  # the same for a block in training mode
 _forced: list[str] = []
 
 
@@ -67,15 +66,16 @@ def impl(name: str) -> Iterator[None]:
         _forced.pop()
 
 
-def use_blocked(device_type: str, elements: int, compiling: bool, grad: bool | None = None) -> bool:
+def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False) -> bool:
     """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked.
 
-    ``grad``: whether autograd records the block (default: ``torch.is_grad_enabled()``).
+    ``training``: whether the block is in training mode. The choice follows the module's mode, not
+    autograd's, so that a forward run without grad and its recomputation with grad (reentrant
+    activation checkpointing) take the same path and draw the same dropout masks.
     """
     if compiling:
         return False
     choice = get_impl()
     if choice == "auto":
-        grad = torch.is_grad_enabled() if grad is None else grad
-        return device_type == "cpu" and elements > (BLOCKED_MIN_ELEMENTS_GRAD if grad else BLOCKED_MIN_ELEMENTS)
+        return device_type == "cpu" and elements > (BLOCKED_MIN_ELEMENTS_TRAIN if training else BLOCKED_MIN_ELEMENTS)
     return choice == "blocked"

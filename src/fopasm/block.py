@@ -61,7 +61,7 @@ class FoPASM(nn.Module):
 
     Two execution paths compute the same equations: whole tensors in few operators (GPUs, small maps,
     ``torch.compile``) and fused pixel-block Functions (large maps on the CPU); ``fopasm.impl`` and
-    ``FOPASM_IMPL`` choose one, the default picks by device and size (see :mod:`fopasm._impl`).
+    ``FOPASM_IMPL`` choose one, the default picks by device, size and mode (see :mod:`fopasm._impl`).
 
     Args:
         channels: feature channels ``c`` of the stage.
@@ -136,7 +136,7 @@ class FoPASM(nn.Module):
 
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
         if self.marker is not None and self.subspace.lowpass <= 1 and \
-                not use_blocked(aux.device.type, aux.numel(), tracing()):
+                not use_blocked(aux.device.type, aux.numel(), tracing(), self.training):
             new_center, new_aux, loss = flat_block(self, center, aux)  # whole tensors, few operators
             return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
         if self.marker is not None and self.subspace.lowpass <= 1:
