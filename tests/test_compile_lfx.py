@@ -48,6 +48,13 @@ def train_grads(model, params, x, target):
     return out.logits.detach(), out.reg_loss.detach(), grads
 
 
+def assert_logits_close(got, want):
+    """Within 1e-4 relative, or 1e-5 of the largest logit: eager on the CPU computes the blocks' narrow
+    GEMMs transposed (``fopasm._flat._lin``), the compiled graph as written, so sums run in another
+    order (about 3e-5 apart on logits up to ~30 here)."""
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5 * want.abs().max().item())
+
+
 def assert_grads_close(got, want, rel=1e-4):
     """Each gradient within ``rel`` of its own largest entry (sums over every pixel, in another order), or of
     1/100 of the model's largest gradient where its own is smaller: some gradients are zero in exact
@@ -66,14 +73,14 @@ def test_compiled_lfx_equals_eager_in_inference_and_training():
     model.eval()
     with torch.no_grad():
         want, got = model(x), compiled(x)
-    torch.testing.assert_close(got.logits, want.logits, rtol=1e-4, atol=1e-5)
+    assert_logits_close(got.logits, want.logits)
     torch.testing.assert_close(got.reg_loss, want.reg_loss, rtol=1e-4, atol=1e-7)
     assert want.reg_loss > 0  # the blocks are on and their loss is compared, not two zeros
 
     names, params = zip(*model.named_parameters())
     want = train_grads(model, params, x, target)
     got = train_grads(compiled, params, x, target)
-    torch.testing.assert_close(got[0], want[0], rtol=1e-4, atol=1e-5)
+    assert_logits_close(got[0], want[0])
     torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-7)
     adapter = [i for i, n in enumerate(names) if ".marker." in n or ".subspace." in n]
     assert adapter and all(want[2][i].abs().sum() > 0 for i in adapter)  # FoP-ASM's weights learn

@@ -25,7 +25,6 @@ import contextlib
 import os
 from collections.abc import Iterator
 
-
 from ._errors import FoPASMError
 
 __all__ = ["impl", "get_impl"]
