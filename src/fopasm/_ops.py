@@ -291,6 +291,8 @@ class MarkerHidden(torch.autograd.Function):
             x1 = like_layout(x1, input_layout(x))
             grad_x, grad_x1, grad_w_x = _pool_grads(x, x1.unsqueeze(1), lse, ctx.tau, grad_a, grad_p, w_x.t(),
                                                     grad_h, need_x=need_x, need_x1=need_x1, need_w=need_w)
-        grad_w_phi = torch.matmul(grad_h, phi.transpose(-1, -2).to(dt)).sum((0, 1)) if ctx.needs_input_grad[3] else None
+        # (m, hid) transposed: m (1 or 2) output columns would be a GEMM shape the CPU's BLAS runs slowly
+        grad_w_phi = torch.matmul(phi.to(dt), grad_h.transpose(-1, -2)).sum((0, 1)).t() if ctx.needs_input_grad[3] \
+            else None
         grad_bias = grad_h.sum((0, 1, 3)) if ctx.has_bias and ctx.needs_input_grad[4] else None
         return grad_x, grad_x1, grad_w_x, grad_w_phi, grad_bias, None, None, None, None, None
