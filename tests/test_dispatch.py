@@ -20,7 +20,7 @@ from fopasm._impl import use_blocked
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-from bench_dispatch import block_counts, build, model_counts  # noqa: E402
+from bench_dispatch import block_counts, build, model_counts
 
 
 def test_auto_blocks_only_large_cpu_maps_and_never_under_compile():
@@ -48,9 +48,8 @@ def test_impl_nests_and_the_environment_variable_is_read(monkeypatch):
     monkeypatch.setenv("FOPASM_IMPL", "fast")
     with pytest.raises(FoPASMError, match="FOPASM_IMPL must be one of 'auto', 'flat', 'blocked', got 'fast'"):
         fopasm.get_impl()
-    with pytest.raises(FoPASMError, match="impl must be one of"):
-        with fopasm.impl("Flat"):
-            pass
+    with pytest.raises(FoPASMError, match="impl must be one of"), fopasm.impl("Flat"):
+        pass
 
 
 def test_the_environment_variable_chooses_the_path_in_a_new_process():
@@ -149,3 +148,26 @@ def test_reentrant_checkpointing_recomputes_the_same_path_and_dropout():
     checkpointed = grads(lambda: torch.utils.checkpoint.checkpoint(block, center, aux, use_reentrant=True))
     for a, b in zip(plain, checkpointed):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("path", ["flat", "blocked"])
+def test_cpu_dropout_masks_are_kept_at_one_byte_per_element(path):
+    """Both CPU paths keep their dropout masks for backward as uint8, not as bool or float.
+
+    A float mask is four bytes per element of every view; a bool one converts into float (each time
+    a kernel applies it) 5-15x slower than uint8 on the CPU. Found among the saved tensors as the ones
+    of the views' size holding only zeros and ones.
+    """
+    block = fopasm.FoPASM(16, gamma_init=0.1, drop=0.3).train()
+    center = torch.randn(2, 16, 8, 8, requires_grad=True)
+    aux = torch.randn(2, 3, 8, 8, 16).permute(0, 1, 4, 2, 3).requires_grad_()
+    saved = []
+    with fopasm.impl(path), torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        block(center, aux)
+
+    def is_mask(t):
+        return t.numel() >= aux.numel() and (not t.is_floating_point() or bool(((t == 0) | (t == 1)).all()))
+
+    masks = [t for t in saved if is_mask(t)]
+    assert masks, "no dropout mask among the saved tensors"
+    assert all(t.dtype == torch.uint8 for t in masks), [(t.dtype, tuple(t.shape)) for t in masks]

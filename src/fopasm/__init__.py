@@ -8,13 +8,19 @@ Example:
     ((1, 64, 32, 32), (1, 4, 64, 32, 32))
 """
 
-from ._errors import FoPASMError
 from . import functional, lightfield
-from .adapters import adapter_parameter_counts, freeze_backbone, load_adapter, print_trainable_parameters, save_adapter
+from ._errors import FoPASMError
+from ._impl import get_impl, impl
+from .adapters import (
+    adapter_parameter_counts,
+    freeze_backbone,
+    load_adapter,
+    print_trainable_parameters,
+    save_adapter,
+)
 from .block import FoPASM, FoPASMOutput
 from .discovery import StageInfo, find_stages
 from .fusion import ViewFusion
-from ._impl import get_impl, impl
 from .marker import FoPMarker
 from .subspace import ManifoldSubspace, SubspaceOutput, SubspaceRegularization
 from .wrap import LightFieldBackbone, WrapOutput, wrap

@@ -151,8 +151,8 @@ class _MaskedUpdate(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, views: Tensor, r: Tensor, gamma: Tensor, p: float):
-        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=r.dim() == 3)  # in the layout of r
-        keep = keep.to(r.dtype)
+        # uint8, in the layout of r: saved at one byte per element, promoted to r's dtype inside each kernel
+        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=r.dim() == 3)
         coef = gamma.item() / rate
         ctx.save_for_backward(r, keep)
         ctx.coef, ctx.rate = coef, rate
@@ -161,7 +161,7 @@ class _MaskedUpdate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         r, keep = ctx.saved_tensors
-        masked = keep * grad  # in the layout of keep, which is that of r
+        masked = keep * grad  # in the layout of keep, which is that of r (keep first: its strides decide)
         grad_gamma = None
         if ctx.needs_input_grad[2]:
             m, rr = _dense(masked, r.to(masked.dtype))

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 
 from ._errors import FoPASMError
 
-__all__ = ["impl", "get_impl"]
+__all__ = ["get_impl", "impl"]
 
 IMPLS = ("auto", "flat", "blocked")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU

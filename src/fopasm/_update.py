@@ -1,7 +1,7 @@
 """The residual update of the FoP-ASM block and its loss terms, with what they keep for backward (LFX, Sec. III-D (2)-(3)).
 
 - :class:`AffineUpdate`: ``X^ = X + gamma * Dropout(W z + b)`` for a low-rank ``z``. Saves ``z`` and the
-  dropout mask (bool), never ``W z + b``; the gradients of ``W``, ``b`` and ``gamma`` all come from one
+  dropout mask (one byte per element), never ``W z + b``; the gradients of ``W``, ``b`` and ``gamma`` all come from one
   GEMM ``(mask * dL/dX^) @ [z; 1]^T``.
 - :class:`InputFromOutput`: lets the marker's backward rebuild the auxiliary input ``X`` from ``X^``,
   the tensor the next layer keeps anyway, instead of keeping ``X`` as a second aux-sized copy.
@@ -21,19 +21,22 @@ __all__ = ["AffineUpdate", "InputFromOutput", "SquaredError", "dropout_keep_mask
 
 
 def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: bool = False) -> tuple[Tensor, float]:
-    """A Bernoulli keep mask (bool) with drop probability ``p`` quantized to 1/65536, and its keep rate.
+    """A Bernoulli keep mask (uint8, 0 or 1) with drop probability ``p`` quantized to 1/65536, and its keep rate.
 
     Sixteen random bits per element, four from each 64-bit draw: a quarter of the draws of
     ``bernoulli_``, which dominates dropout's cost on CPU. The returned keep rate is the exact one of
     the quantized threshold, so scaling by its inverse keeps ``E[out]`` unbiased. ``cl=True`` lays the
     mask out channels-last (the last two dims swapped in memory), like the tensor it masks.
+
+    The comparison's bool result viewed as uint8 (the same bytes): on the CPU, torch 2.14 converts or
+    multiplies a bool tensor into float 5-15x slower than a uint8 one (262k elements: 456 vs 31 us).
     """
     n = 1
     for s in shape:
         n *= s
     drop = round(p * 65536)
     bits = torch.randint(-(2**63), 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=device)
-    keep = bits.view(torch.int16)[:n] >= drop - 32768
+    keep = (bits.view(torch.int16)[:n] >= drop - 32768).view(torch.uint8)
     if cl:
         return keep.view(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2), 1.0 - drop / 65536
     return keep.view(shape), 1.0 - drop / 65536
