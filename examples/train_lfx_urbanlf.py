@@ -54,8 +54,8 @@ REAL = {"variant": "b2", "size": [480, 640], "epochs": 500, "batch_size": 2, "lr
 SYNTHETIC = {"variant": "b0", "size": [64, 64], "epochs": 10, "batch_size": 8, "lr": 1e-3, "warmup": 40,
              "eval_every": 2, "num_samples": 320}
 
-MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread), commit d65caf4: 397 s (on a machine
-    running ~1.5x slower that day), val mIoU 85.70 against an all-background level of 40.16. Seeds 0-2 (commit 01fcafd): LFX 85.63, --model cmnext
+MEASURED = """    Measured in a fresh clone and venv on 2 CPU cores (one thread), commit 7ab1df6: 376 s (on a machine
+    running ~1.5x slower than on 12-15), val mIoU 85.70 against an all-background level of 40.16. Seeds 0-2 (commit 01fcafd): LFX 85.63, --model cmnext
     85.95, --model center 40.28 (README)."""
 
 EPILOG = f"""recipes (flags left unset take these):
