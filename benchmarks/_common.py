@@ -66,10 +66,9 @@ def steady_allocator() -> bool:
     """
     name = ctypes.util.find_library("c")
     try:
-        libc = ctypes.CDLL(name) if name else None
-        mallopt = libc.mallopt if libc is not None else None
-    except (OSError, AttributeError):
-        return False
+        mallopt = ctypes.CDLL(name).mallopt if name else None
+    except (OSError, AttributeError):  # a libc without mallopt: not glibc
+        mallopt = None
     if mallopt is None:
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3

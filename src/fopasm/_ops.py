@@ -25,7 +25,8 @@ import torch
 from torch import Tensor
 
 __all__ = [
-    "ChannelPool", "MarkerHidden", "channels_last", "like_layout", "over_views", "proj", "proj_add_", "tracing",
+    "ChannelPool", "MarkerHidden", "channels_last", "like_layout", "narrow_weight_grad", "over_views", "proj",
+    "proj_add_", "tracing",
 ]
 
 _EXP_FLOOR = -80.0  # exp(-80) = 1.8e-35 is still a normal float32
@@ -82,6 +83,16 @@ def proj(w: Tensor, x: Tensor, out: Tensor | None = None, cl: bool = False) -> T
         ob = out.reshape(-1, w.shape[0], n)
         y = torch.baddbmm(ob.transpose(-1, -2), xb, wb) if cl else torch.baddbmm(ob, wb, xb)
     return (y.transpose(-1, -2) if cl else y).reshape(*lead, w.shape[0], n)
+
+
+def narrow_weight_grad(grad: Tensor, x: Tensor, dims: int | tuple[int, ...]) -> Tensor:
+    """``sum_dims grad @ x^T``, ``(o, i)``: the gradient of a weight applied to ``x`` ``(..., i, n)``, from ``grad``
+    ``(..., o, n)``, for a narrow ``i`` (a rank, one or two marker channels).
+
+    Computed as ``(x @ grad^T)^T``: the direct form is a GEMM with ``i`` output columns, a shape the CPU's
+    BLAS (MKL) runs 8-20x slower than its transpose ((4, 64, 1024) @ (4, 1024, 9): 941 vs 118 us).
+    """
+    return torch.matmul(x, grad.transpose(-1, -2)).sum(dims).t()
 
 
 def proj_add_(out: Tensor, w: Tensor, x: Tensor) -> Tensor:
@@ -291,8 +302,6 @@ class MarkerHidden(torch.autograd.Function):
             x1 = like_layout(x1, input_layout(x))
             grad_x, grad_x1, grad_w_x = _pool_grads(x, x1.unsqueeze(1), lse, ctx.tau, grad_a, grad_p, w_x.t(),
                                                     grad_h, need_x=need_x, need_x1=need_x1, need_w=need_w)
-        # (m, hid) transposed: m (1 or 2) output columns would be a GEMM shape the CPU's BLAS runs slowly
-        grad_w_phi = torch.matmul(phi.to(dt), grad_h.transpose(-1, -2)).sum((0, 1)).t() if ctx.needs_input_grad[3] \
-            else None
+        grad_w_phi = narrow_weight_grad(grad_h, phi.to(dt), (0, 1)) if ctx.needs_input_grad[3] else None
         grad_bias = grad_h.sum((0, 1, 3)) if ctx.has_bias and ctx.needs_input_grad[4] else None
         return grad_x, grad_x1, grad_w_x, grad_w_phi, grad_bias, None, None, None, None, None

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._ops import _pixel_blocks, channels_last, proj, tracing
+from ._ops import _pixel_blocks, channels_last, narrow_weight_grad, proj, tracing
 
 __all__ = ["AffineUpdate", "InputFromOutput", "SquaredError", "dropout_keep_mask"]
 
@@ -97,15 +97,13 @@ class AffineUpdate(torch.autograd.Function):
 
         def block(b: slice) -> Tensor | None:
             gm = grad[..., b] if keep is None else grad[..., b] * keep[..., b].to(grad.dtype)
-            # (k [+1], c), transposed below: the (c, k [+1]) product directly has k [+1] output columns, a
-            # GEMM shape the CPU's BLAS runs 8-20x slower (benchmarks/results/targets.md, 2026-12-17)
-            qs.append(torch.matmul(z1[..., b].to(gm.dtype), gm.transpose(-1, -2)).sum(0))
+            qs.append(narrow_weight_grad(gm, z1[..., b].to(gm.dtype), 0))  # (c, k [+1])
             return proj(w_t, gm) if need_z else None
 
         n = grad.shape[-1]
         out = grad.new_empty(z1.shape[0], ctx.k, n) if need_z else None
         grad_z = _blockwise(n, grad[..., :1].numel(), block, out)
-        q = (qs[0] if len(qs) == 1 else torch.stack(qs).sum(0)).t()  # (c, k [+1])
+        q = qs[0] if len(qs) == 1 else torch.stack(qs).sum(0)
         grad_w1 = q * coef
         # <w, q>: a sum with much cancellation, so in float64 (the operands are small matrices)
         grad_gamma = (q.double() * w1.double()).sum().to(gamma.dtype) / ctx.rate if ctx.needs_input_grad[4] else None
@@ -224,7 +222,7 @@ class SquaredError(torch.autograd.Function):
         x, z, w, bias = ctx.saved_tensors
         e = _residual(x, z, w, bias).mul_(2 * grad)
         grad_z = proj(-w.t(), e) if ctx.needs_input_grad[1] else None
-        grad_w = -torch.matmul(z, e.transpose(-1, -2)).sum(0).t() if ctx.needs_input_grad[2] else None  # k rows, not columns
+        grad_w = -narrow_weight_grad(e, z, 0) if ctx.needs_input_grad[2] else None
         grad_bias = -e.sum((0, 2)) if bias is not None and ctx.needs_input_grad[3] else None
         return e, grad_z, grad_w, grad_bias
 
