@@ -35,21 +35,28 @@ def test_time_alternating_reports_faults_per_run():
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
-    # In a child process (mallopt is process-wide): a block at the main job's stage 1 on the flat path,
-    # alone in a small process, faults ~800 pages in per call with glibc's defaults on this project's
-    # machine (inside LFX none); with the heap kept it settles at none (after a few calls: warm-up).
+    # In a child process (mallopt is process-wide), one thread as the benchmarks run: a block at the main
+    # job's stage 1 on the flat path, alone in a small process. With glibc's defaults most such processes
+    # on this project's machine fault 100-2500 pages in per call, and a few settle at none by chance
+    # (4 of 6 faulted, 2 did not); inside LFX none. With the heap kept it settles at none. A one-off of
+    # ~130 faults can still land on any call (in CI, and in 2 of 15 processes here), so the least of four
+    # 10-call windows is what must be near zero.
     code = (
         f"import sys, torch, fopasm; sys.path.insert(0, {str(BENCH)!r})\n"
         "from _common import machine, minor_faults, steady_allocator\n"
         "assert steady_allocator()\n"
+        "torch.set_num_threads(1)\n"
         "block = fopasm.FoPASM(32, gamma_init=0.1).eval()\n"
         "center, aux = torch.randn(8, 32, 16, 16), torch.randn(8, 4, 16, 16, 32).permute(0, 1, 4, 2, 3)\n"
+        "windows = []\n"
         "with torch.no_grad(), fopasm.impl('flat'):\n"
         "    for _ in range(30): block(center, aux)\n"
-        "    f = minor_faults()\n"
-        "    for _ in range(5): block(center, aux)\n"
-        "print(minor_faults() - f, machine(1)['allocator'])\n"
+        "    for _ in range(4):\n"
+        "        f = minor_faults()\n"
+        "        for _ in range(10): block(center, aux)\n"
+        "        windows.append(minor_faults() - f)\n"
+        "print(min(windows), machine(1)['allocator'])\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
-    assert int(out[0]) < 100, out
+    assert int(out[0]) < 20, out
     assert "M_TRIM_THRESHOLD" in out[1]
