@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import json
+import math
 import os
 import platform
 import resource
@@ -128,6 +129,20 @@ def time_alternating(fns: dict[str, Callable[[], object]], *, repeats: int = 5, 
             faults[name].append(minor_faults() - f0)
     return {name: {"median": statistics.median(t), "min": min(t), "all": t, "faults": statistics.median(faults[name])}
             for name, t in times.items()}
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free interval for the median of ``values``: order statistics ``(k, n + 1 - k)``.
+
+    ``k`` is the largest rank with ``P(Binomial(n, 1/2) < k) <= (1 - level) / 2``, so the interval
+    holds the true median at least ``level`` of the time for independent draws whatever their
+    distribution. None when there are too few values for that level (fewer than 6 at 95%).
+    """
+    v, n = sorted(values), len(values)
+    tail, k = (1 - level) / 2, 0
+    while k < n // 2 and sum(math.comb(n, i) for i in range(k + 1)) / 2**n <= tail:
+        k += 1
+    return (v[k - 1], v[n - k]) if k else None
 
 
 def markdown_table(header: list[str], rows: list[list]) -> str:

@@ -28,7 +28,15 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from _common import MEMORY_ENV, machine, markdown_table, peak_memory_of, time_alternating, write_results
+from _common import (
+    MEMORY_ENV,
+    machine,
+    markdown_table,
+    median_interval,
+    peak_memory_of,
+    time_alternating,
+    write_results,
+)
 from lfx.models import build_lfx
 
 
@@ -138,9 +146,11 @@ def main() -> None:
         return f"{100 * (a / b - 1):+.2f}%"
 
     def paired(t):
-        """Median and range of the per-round ratios lfx/cmnext: adjacent runs, so slow drift cancels."""
+        """Median, 95% interval of the median and range of the per-round ratios lfx/cmnext: adjacent runs,
+        so slow drift cancels."""
         r = sorted(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
-        return {"median": statistics.median(r), "min": r[0], "max": r[-1]}
+        ci = median_interval(r)
+        return {"median": statistics.median(r), "min": r[0], "max": r[-1], "ci95": ci}
 
     ratios = {"forward": paired(fwd), **({"train": paired(train)} if train else {})}
 
@@ -151,8 +161,9 @@ def main() -> None:
          pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])],
     ]
     def paired_row(label, r):
-        return [f"{label}, median of per-round ratios (range)", "", "",
-                f"{pct(r['median'], 1)} ({pct(r['min'], 1)} to {pct(r['max'], 1)})"]
+        ci = "" if r["ci95"] is None else f", 95% interval of the median {pct(r['ci95'][0], 1)} to {pct(r['ci95'][1], 1)}"
+        return [f"{label}, median of per-round ratios (range{'' if r['ci95'] is None else '; interval'})", "", "",
+                f"{pct(r['median'], 1)} (range {pct(r['min'], 1)} to {pct(r['max'], 1)}{ci})"]
 
     rows.append(paired_row("forward", ratios["forward"]))
     if train:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import mmap
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
-from _common import minor_faults, time_alternating
+from _common import median_interval, minor_faults, time_alternating
 
 
 def _touch_fresh_pages() -> None:
@@ -60,3 +61,17 @@ def test_steady_allocator_stops_a_lone_block_faulting_its_temporaries_in():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
     assert int(out[0]) < 20, out
     assert "M_TRIM_THRESHOLD" in out[1]
+
+
+def test_median_interval_is_the_binomial_order_statistics():
+    # The tables' ranks for 95%: n = 10 -> 2nd and 9th, n = 6 -> 1st and 6th; n = 5 has none
+    assert median_interval(list(range(10, 0, -1))) == (2, 9)
+    assert median_interval([3, 1, 2, 6, 5, 4]) == (1, 6)
+    assert median_interval([1, 2, 3, 4, 5]) is None
+    # and it holds the true median at least 95% of the time, here for a skewed distribution
+    rng = random.Random(0)
+    hits = 0
+    for _ in range(2000):
+        lo, hi = median_interval([rng.expovariate(1.0) for _ in range(15)])
+        hits += lo <= 0.6931 <= hi  # the median of Exp(1) is ln 2
+    assert hits / 2000 >= 0.94

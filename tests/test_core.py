@@ -183,7 +183,19 @@ def test_float32_matches_reference_with_dropout(path, b, a, c, hw, seed, drop):
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
     assert_all_close(got, want, scaled=1e-5)
     assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
-    assert_all_close(got_grads[2:], want_grads[2:], scaled=1e-4)  # parameter gradients: sums over every pixel
+    gi = 2 + [n for n, _ in block.named_parameters()].index("subspace.gamma")
+    others = [i for i in range(2, len(got_grads)) if i != gi]
+    # parameter gradients: sums over every pixel
+    assert_all_close([got_grads[i] for i in others], [want_grads[i] for i in others], scaled=1e-4)
+    # gamma's gradient sums g * r_drop over every element of every view, and the terms cancel (|sum| ~1
+    # from terms summing to ~1e4 in magnitude), so its error is measured against the terms' magnitudes:
+    # sum |g * r_drop| = sum |g * (out - in)| / |gamma|, from the reference, and 16 float32 epsilons of it.
+    g = torch.Generator().manual_seed(0)  # the output gradients of block_grads and reference_grads
+    gc, ga = (torch.randn(t.shape, generator=g).double() for t in want[:2])
+    terms = ((gc * (want[0] - center.double())).abs().sum() + (ga * (want[1] - aux.double())).abs().sum())
+    terms = terms.item() / abs(block.subspace.gamma.item())
+    err = abs(got_grads[gi].item() - want_grads[gi].item())
+    assert err <= 16 * torch.finfo(torch.float32).eps * max(terms, 1.0), (err, terms)
 
 
 def test_dropout_drops_the_residual_at_rate_p():
