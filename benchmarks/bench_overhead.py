@@ -1,7 +1,7 @@
 """What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
-        [--variant b2] [--batch 1] [--compile] [--name overhead]
+        [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
@@ -11,7 +11,8 @@ warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the ru
 set's high-water mark above the one before the run (see ``_common.peak_memory_of``).
 ``--compile`` times both models under ``torch.compile`` (inductor; compiled in the warm-up runs, eval and
 training graphs each once) instead of eagerly, and skips peak memory.
-Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios.
+Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios and a
+distribution-free 95% interval of their median (``_common.median_interval``; from 6 rounds on).
 """
 
 from __future__ import annotations
@@ -103,6 +104,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
+    parser.add_argument("--no-forward", action="store_true", help="skip the forward timing")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     parser.add_argument("--compile", action="store_true",
                         help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -130,15 +133,17 @@ def main() -> None:
                 model.eval()(x)
         return run
 
-    fwd = time_alternating({n: forward(m) for n, m in runs.items()}, repeats=args.repeats,
-                           warmup=args.warmup, device=device)
-    print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
+    fwd = None
+    if not args.no_forward:
+        fwd = time_alternating({n: forward(m) for n, m in runs.items()}, repeats=args.repeats,
+                               warmup=args.warmup, device=device)
+        print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
     train = None
     if not args.no_train:
         train = time_alternating({n: train_step_fn(m, x, target) for n, m in runs.items()},
                                  repeats=args.repeats, warmup=args.warmup, device=device)
         print("train", {n: v["median"] for n, v in train.items()}, flush=True)
-    memory = None if args.compile else \
+    memory = None if args.compile or args.no_memory else \
         {n: {mode: peak_memory(n, mode, args) for mode in ("forward", "train_step")} for n in models}
     print("memory", memory, flush=True)
 
@@ -152,20 +157,21 @@ def main() -> None:
         ci = median_interval(r)
         return {"median": statistics.median(r), "min": r[0], "max": r[-1], "ci95": ci}
 
-    ratios = {"forward": paired(fwd), **({"train": paired(train)} if train else {})}
+    ratios = {**({"forward": paired(fwd)} if fwd else {}), **({"train": paired(train)} if train else {})}
 
     rows = [
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
         ["GMACs", f"{macs['cmnext'] / 1e9:.2f}", f"{macs['lfx'] / 1e9:.2f}", pct(macs["lfx"], macs["cmnext"])],
-        ["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
-         pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])],
     ]
     def paired_row(label, r):
         ci = "" if r["ci95"] is None else f", 95% interval of the median {pct(r['ci95'][0], 1)} to {pct(r['ci95'][1], 1)}"
         return [f"{label}, median of per-round ratios (range{'' if r['ci95'] is None else '; interval'})", "", "",
                 f"{pct(r['median'], 1)} (range {pct(r['min'], 1)} to {pct(r['max'], 1)}{ci})"]
 
-    rows.append(paired_row("forward", ratios["forward"]))
+    if fwd:
+        rows.append(["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
+                     pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])])
+        rows.append(paired_row("forward", ratios["forward"]))
     if train:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])

@@ -1,0 +1,33 @@
+"""bench_overhead.py end to end at a tiny size: its flags, its table and the interval of the per-round median."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_overhead.py"
+
+
+def _run(tmp_path: Path, *flags: str) -> tuple[str, dict]:
+    name = str(tmp_path / "overhead")  # an absolute name: the results land in tmp_path
+    subprocess.run([sys.executable, str(BENCH), "--variant", "b0", "--size", "64", "64", "--batch", "2", "--repeats", "6",
+                    "--warmup", "1", "--no-memory", "--name", name, *flags], check=True, capture_output=True, text=True)
+    return (tmp_path / "overhead.md").read_text(), json.loads((tmp_path / "overhead.json").read_text())
+
+
+def test_training_only_run_reports_the_interval_of_the_per_round_median(tmp_path):
+    md, data = _run(tmp_path, "--no-forward")
+    assert data["forward"] is None and "forward (ms)" not in md and "training step (ms)" in md
+    r = data["ratios"]["train"]
+    ratios = sorted(a / b for a, b in zip(data["train"]["lfx"]["all"], data["train"]["cmnext"]["all"]))
+    assert len(ratios) == 6 and r["min"] == ratios[0] and r["max"] == ratios[-1]
+    assert r["ci95"] == [ratios[0], ratios[-1]]  # 6 rounds: the 95% interval is the 1st and 6th order statistics
+    assert "95% interval of the median" in md
+
+
+def test_forward_only_run_has_no_training_rows(tmp_path):
+    md, data = _run(tmp_path, "--no-train")
+    assert data["train"] is None and "training step" not in md and "forward (ms)" in md
+    assert set(data["ratios"]) == {"forward"}
