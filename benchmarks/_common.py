@@ -139,9 +139,10 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
     distribution. None when there are too few values for that level (fewer than 6 at 95%).
     """
     v, n = sorted(values), len(values)
-    tail, k = (1 - level) / 2, 0
-    while k < n // 2 and sum(math.comb(n, i) for i in range(k + 1)) / 2**n <= tail:
+    tail, k, below = (1 - level) / 2, 0, 1 / 2**n  # below: P(Binomial(n, 1/2) <= k)
+    while k < n // 2 and below <= tail:
         k += 1
+        below += math.comb(n, k) / 2**n
     return (v[k - 1], v[n - k]) if k else None
 
 

@@ -80,7 +80,7 @@ class AffineUpdate(torch.autograd.Function):
         else:  # block by block, each written straight into the result: one pass over it
             out = torch.empty_like(x)
             for b in _pixel_blocks(x.shape[-1], x[..., :1].numel()):
-                torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b].to(x.dtype), out=out[..., b])
+                torch.addcmul(x[..., b], proj(w1c, z1[..., b], cl=cl), keep[..., b], out=out[..., b])
         ctx.save_for_backward(z1, w1, gamma, keep, out if link is not None else None)
         ctx.rate, ctx.has_bias, ctx.k, ctx.cl, ctx.link = rate, bias is not None, z.shape[1], cl, link
         return out
@@ -96,7 +96,7 @@ class AffineUpdate(torch.autograd.Function):
         qs = []
 
         def block(b: slice) -> Tensor | None:
-            gm = grad[..., b] if keep is None else grad[..., b] * keep[..., b].to(grad.dtype)
+            gm = grad[..., b] if keep is None else grad[..., b] * keep[..., b]
             qs.append(narrow_weight_grad(gm, z1[..., b].to(gm.dtype), 0))  # (c, k [+1])
             return proj(w_t, gm) if need_z else None
 
@@ -201,7 +201,7 @@ class RebuiltInput:
         if self._keep is None:
             x = proj(self._neg_w1c, z, out=out, cl=self.cl)
         else:
-            x = torch.addcmul(out, proj(self._neg_w1c, z, cl=self.cl), self._keep[..., b].to(out.dtype))
+            x = torch.addcmul(out, proj(self._neg_w1c, z, cl=self.cl), self._keep[..., b])
         return x.unflatten(0, self.shape[:-2])
 
 
