@@ -335,6 +335,27 @@ def test_compile_fullgraph_training_equals_eager():
     assert_all_close(got[1], want[1], scaled=1e-5)  # float32 sums over every pixel (see above)
 
 
+def nhwc_views(b, a, c, h, w):
+    """Auxiliary views laid out channels-last, as LFX's hub hands them to the blocks."""
+    return torch.randn(b, a, h, w, c).permute(0, 1, 4, 2, 3)
+
+
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_compile_dynamic_shapes_equals_eager(layout):
+    """Compiled once with symbolic shapes, the block serves maps of other sizes (as when a model trained on
+    crops evaluates whole images): the layout checks guard on Python bools, not symbolic expressions, which
+    sympy refused to compare (torch 2.14: "BooleanAtom not allowed in this context")."""
+    block = randomize(FoPASM(16, drop=0.0), 2).train()
+    compiled = torch.compile(block, dynamic=True, backend="aot_eager")
+    for h, w in [(6, 7), (5, 4), (3, 3)]:
+        x = torch.randn(2, 16, h, w)
+        y = nhwc_views(2, 3, 16, h, w) if layout == "nhwc" else torch.randn(2, 3, 16, h, w)
+        got, want = block_grads(compiled, x, y), block_grads(block, x, y)
+        assert_all_close(got[0], want[0])
+        assert got[0][1].stride() == want[0][1].stride()  # the views come back in their layout
+        assert_all_close(got[1], want[1], scaled=1e-5)
+
+
 def test_export_succeeds():
     block = randomize(FoPASM(16), 2).eval()
     x, y = torch.randn(2, 16, 6, 7), torch.randn(2, 3, 16, 6, 7)

@@ -33,8 +33,13 @@ _EXP_FLOOR = -80.0  # exp(-80) = 1.8e-35 is still a normal float32
 
 
 def channels_last(x: Tensor) -> bool:
-    """Whether ``x`` (``(..., c, n)``) holds each pixel's channels contiguously (an NHWC/token layout)."""
-    return x.shape[-1] > 1 and x.shape[-2] > 1 and x.stride(-2) == 1
+    """Whether ``x`` (``(..., c, n)``) holds each pixel's channels contiguously (an NHWC/token layout).
+
+    A Python bool, also when ``torch.compile`` traces symbolic shapes: the condition is a guard there,
+    and layouts compare as bools (``bool()`` of it would stay symbolic, and comparing two such
+    expressions fails in sympy with torch 2.14).
+    """
+    return True if x.shape[-1] > 1 and x.shape[-2] > 1 and x.stride(-2) == 1 else False  # noqa: SIM210 (see above)
 
 
 def input_layout(x) -> bool:
