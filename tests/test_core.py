@@ -364,6 +364,22 @@ def test_export_succeeds():
         torch.testing.assert_close(got, want)
 
 
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_export_with_dynamic_batch_views_and_map_size(layout):
+    """One exported program serves other batch sizes, view counts and map sizes: nothing in the block
+    specializes a size (a split by quotients of sizes once fixed h and w to the example's)."""
+    block = randomize(FoPASM(16), 2).eval()
+    dim = torch.export.Dim
+    b, a, h, w = dim("b", min=1, max=16), dim("a", min=2, max=9), dim("h", min=2, max=64), dim("w", min=2, max=64)
+    views = nhwc_views if layout == "nhwc" else (lambda *s: torch.randn(*s))
+    program = torch.export.export(block, (torch.randn(2, 16, 6, 8), views(2, 3, 16, 6, 8)),
+                                  dynamic_shapes=({0: b, 2: h, 3: w}, {0: b, 1: a, 3: h, 4: w}))
+    for shape in [(2, 3, 6, 8), (1, 5, 10, 5), (3, 2, 4, 4)]:
+        x, y = torch.randn(shape[0], 16, *shape[2:]), views(shape[0], shape[1], 16, *shape[2:])
+        for got, want in zip(program.module()(x, y), block(x, y)):
+            torch.testing.assert_close(got, want)
+
+
 def test_block_finite_under_bf16_autocast():
     block = randomize(FoPASM(16), 0)
     x, y = torch.randn(1, 16, 4, 4) * 1e4, torch.randn(1, 2, 16, 4, 4) * 1e4

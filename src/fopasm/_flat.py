@@ -38,6 +38,8 @@ Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); output
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -75,9 +77,10 @@ def _to_maps(t: Tensor, *shapes: torch.Size) -> tuple[Tensor, ...]:
     Views, no copies; split in memory order, so each map's gradient comes back in its layout.
     """
     if t.dim() == 3:  # (views, n, c) with the pixels contiguous: NCHW
-        parts = t.transpose(-1, -2).split([s.numel() // s[-3] // s[-2] // s[-1] for s in shapes])
+        parts = t.transpose(-1, -2).split([math.prod(s[:-3]) for s in shapes])  # products, not quotients:
+        # under symbolic shapes (torch.export, dynamic compiles) a quotient of sizes specializes them
         return tuple(p.reshape(s) for p, s in zip(parts, shapes))
-    parts = t.split([s.numel() // s[-3] for s in shapes])  # token rows: NHWC
+    parts = t.split([math.prod(s[:-3]) * s[-2] * s[-1] for s in shapes])  # token rows: NHWC
     return tuple(p.view(*s[:-3], *s[-2:], s[-3]).movedim(-1, -3) for p, s in zip(parts, shapes))
 
 
