@@ -26,24 +26,38 @@ def randomize(block, seed=0):
     return block
 
 
-@pytest.fixture(scope="module", autouse=True, params=["flat", "blocked"])
+@pytest.fixture(scope="module", autouse=True, params=["flat", "flat-gpu-steps", "blocked"])
 def path(request):
-    """Every property below holds on both execution paths (``fopasm.impl``): whole tensors and pixel blocks."""
-    with fopasm.impl(request.param):
-        yield request.param
+    """Every property below holds on every execution path (``fopasm.impl``): whole tensors, pixel blocks, and
+    whole tensors with the steps every device but the CPU takes (``torch.logsumexp``, ``native_dropout``,
+    GEMMs of any width: the path GPU users train on, here on the CPU)."""
+    from fopasm import _flat
+
+    old = _flat.CPU_STEPS
+    _flat.CPU_STEPS = request.param != "flat-gpu-steps"
+    try:
+        with fopasm.impl("blocked" if request.param == "blocked" else "flat"):
+            yield request.param
+    finally:
+        _flat.CPU_STEPS = old
 
 
 def keep_masks(path, seed, p, center_shape, aux_shape):
     """The dropout keep masks (center, aux, keep rate) a training block on the CPU draws after ``torch.manual_seed(seed)``.
 
-    Both paths draw sixteen random bits per element (``dropout_keep_mask``): the flat path one mask
-    over all views ``(b + b * a, c, n)``, the centers first, the blocked path the aux views' and then
-    the center's. (The inputs here are NCHW: the masks are laid out channels-first.)
+    On the CPU both paths draw sixteen random bits per element (``dropout_keep_mask``): the flat path one
+    mask over all views ``(b + b * a, c, n)``, the centers first, the blocked path the aux views' and then
+    the center's. (The inputs here are NCHW: the masks are laid out channels-first.) With the other
+    devices' steps ``torch.native_dropout`` draws the mask: on the CPU ``bernoulli_(1 - p)`` of a
+    tensor laid out like the residuals, ``(b + b * a, c, n)`` in memory.
     """
     from fopasm._update import dropout_keep_mask
 
     torch.manual_seed(seed)
     (b, a), (c, n) = aux_shape[:2], (center_shape[1], math.prod(center_shape[2:]))
+    if path == "flat-gpu-steps":
+        keep = torch.empty(b + b * a, c, n).bernoulli_(1 - p)
+        return keep[:b].view(center_shape), keep[b:].view(aux_shape), 1 - p
     if path == "flat":
         keep, rate = dropout_keep_mask(torch.Size([b + b * a, c, n]), p, "cpu")
         keep = keep.float()
@@ -348,6 +362,7 @@ def test_compile_dynamic_shapes_equals_eager(layout):
     block = randomize(FoPASM(16, drop=0.0), 2).train()
     compiled = torch.compile(block, dynamic=True, backend="aot_eager")
     for h, w in [(6, 7), (5, 4), (3, 3)]:
+        torch.manual_seed(h)  # fixed inputs: gamma's gradient cancels, and its relative error varies with them
         x = torch.randn(2, 16, h, w)
         y = nhwc_views(2, 3, 16, h, w) if layout == "nhwc" else torch.randn(2, 3, 16, h, w)
         got, want = block_grads(compiled, x, y), block_grads(block, x, y)
@@ -386,6 +401,43 @@ def test_block_finite_under_bf16_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = block(x, y)
     assert all(torch.isfinite(t).all() for t in out)
+
+
+def gamma_terms(block, x, y, out):
+    """``sum |g * r_drop|`` over every element, the magnitudes of the terms of gamma's gradient in
+    :func:`block_grads` (its output gradients ``g``), from the outputs: ``r_drop = (out - in) / gamma``."""
+    g = torch.Generator().manual_seed(0)  # the output gradients of block_grads
+    gc, ga = (torch.randn(t.shape, generator=g).double() for t in out[:2])
+    terms = (gc * (out[0].double() - x.double())).abs().sum() + (ga * (out[1].double() - y.double())).abs().sum()
+    return terms.item() / abs(block.subspace.gamma.item())
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "fp16"])
+@pytest.mark.parametrize("seed", [0, 47])
+def test_block_under_cpu_autocast_is_close_to_float32(dtype, seed):
+    """The comparison tests/test_cuda.py makes on a GPU, under the CPU's autocast, on every path.
+
+    Outputs within 3e-2 (bf16) or 8e-3 (fp16) of each tensor's scale, gradients within twice that (1/tau = 14
+    amplifies the pooled term's rounding; the bounds are about 8 epsilons of each type). Gamma's gradient, a
+    sum over every element that cancels (seed 47: |grad| 12 from terms of 7.7e4 in magnitude), within a
+    tenth of the bound of its terms' magnitudes. The views and the loss stay float32, as they came in: the
+    update is a residual one (the blocked path once returned 16-bit views without dropout, float32 with).
+    """
+    tol = {torch.bfloat16: 3e-2, torch.float16: 8e-3}[dtype]
+    torch.manual_seed(seed)
+    block = randomize(FoPASM(64, drop=0.0), 0).train()
+    x, y = torch.randn(1, 64, 12, 10), torch.randn(1, 4, 64, 12, 10)
+    want, want_grads = block_grads(block, x, y)
+    with torch.autocast("cpu", dtype=dtype):
+        got, got_grads = block_grads(block, x, y)
+    assert [t.dtype for t in got] == [torch.float32] * 3  # a residual update keeps its input's dtype
+    assert all(t is None or torch.isfinite(t).all() for t in [*got, *got_grads])
+    assert_all_close(got, want, scaled=tol)
+    gi = 2 + [n for n, _ in block.named_parameters()].index("subspace.gamma")
+    others = [i for i in range(len(got_grads)) if i != gi]
+    assert_all_close([got_grads[i] for i in others], [want_grads[i] for i in others], scaled=2 * tol)
+    err = abs(got_grads[gi].item() - want_grads[gi].item())
+    assert err <= tol / 10 * gamma_terms(block, x, y, want), (err, gamma_terms(block, x, y, want))
 
 
 def test_center_only_and_none_aux():

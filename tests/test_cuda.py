@@ -12,14 +12,14 @@ from contextlib import nullcontext
 
 import pytest
 import torch
+from test_compile_lfx import assert_grads_close, assert_logits_close, inputs, lfx_b0, train_grads
+from test_core import assert_all_close, block_grads, naive_block, randomize, reference_grads
 
 import fopasm
 import fopasm._ops
 import fopasm._update
 from fopasm import FoPASM
 from fopasm._impl import use_blocked
-from test_compile_lfx import assert_grads_close, inputs, lfx_b0, train_grads
-from test_core import assert_all_close, block_grads, naive_block, randomize, reference_grads
 
 DEVICE = torch.device(os.environ.get("FOPASM_CUDA_TESTS_DEVICE", "cuda"))
 pytestmark = [
@@ -147,11 +147,11 @@ def test_compiled_lfx_equals_eager():
     compiled = torch.compile(model)
     with torch.no_grad():
         want, got = model.eval()(x), compiled.eval()(x)
-    torch.testing.assert_close(got.logits, want.logits, rtol=1e-4, atol=1e-5)
+    assert_logits_close(got.logits, want.logits)  # inductor sums in other orders (1.3e-5 apart on the CPU)
     torch.testing.assert_close(got.reg_loss, want.reg_loss, rtol=1e-4, atol=1e-7)
     names, params = zip(*model.named_parameters())
     want, got = train_grads(model, params, x, target), train_grads(compiled, params, x, target)
-    torch.testing.assert_close(got[0], want[0], rtol=1e-4, atol=1e-5)
+    assert_logits_close(got[0], want[0])
     assert_grads_close(zip(names, got[2]), want[2], rel=1e-3)
 
 

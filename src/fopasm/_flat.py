@@ -51,7 +51,8 @@ __all__ = ["flat_block"]
 
 #: Use the CPU's own steps (floored log-sum-exp, 16-bit dropout masks, no narrow GEMMs) on CPU tensors in
 #: eager mode.
-#: ``benchmarks/bench_dispatch.py`` turns it off to count, on a CPU, what every other device runs.
+#: ``benchmarks/bench_dispatch.py`` turns it off to count, on a CPU, what every other device runs, and
+#: ``tests/test_core.py`` to check those steps against the per-view reference.
 CPU_STEPS = True
 #: Output (or input) channels below which a token GEMM is narrow for the CPU's BLAS (see :func:`_lin`).
 NARROW = 16

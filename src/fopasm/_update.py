@@ -76,7 +76,8 @@ class AffineUpdate(torch.autograd.Function):
         w1c = (w1 * (gamma / rate)).to(z1.dtype)
 
         if keep is None:  # one GEMM into a fresh result in the layout of x, then x added: two passes
-            out = proj(w1c, z1, cl=cl).add_(x)  # (small-k GEMMs per pixel block cost more than they save)
+            r = proj(w1c, z1, cl=cl)  # (small-k GEMMs per pixel block cost more than they save)
+            out = r.add_(x) if r.dtype == x.dtype else x + r  # in x's dtype (a 16-bit r under autocast)
         else:  # block by block, each written straight into the result: one pass over it
             out = torch.empty_like(x)
             for b in _pixel_blocks(x.shape[-1], x[..., :1].numel()):
