@@ -279,22 +279,20 @@ def test_compile_fullgraph_equals_eager() -> None:
         torch.testing.assert_close(u, v, rtol=0, atol=0)
 
 
-@pytest.mark.slow
-def test_compiled_and_exported_wraps_serve_other_image_sizes() -> None:
-    """Compiled with symbolic shapes, and exported with a symbolic image size, a wrap serves other image
-    sizes (a model trained on crops, evaluated on whole images)."""
+def test_exported_wrap_serves_other_image_sizes() -> None:
+    """Exported with a symbolic image size, a wrap serves other image sizes (a model trained on crops,
+    evaluated on whole images). tests/test_core.py compiles a block with symbolic shapes (here that
+    takes ~50 s)."""
     model = wrap(timm.create_model("resnet18", features_only=True), num_views=3, drop=0.0).eval()
     perturb(model)
-    compiled = torch.compile(model, dynamic=True, backend="aot_eager")
     h, w = torch.export.Dim("h", min=1, max=8), torch.export.Dim("w", min=1, max=8)
     program = torch.export.export(model, (views(b=1),), dynamic_shapes=({3: 32 * h, 4: 32 * w},))
     for size in [SIZE, (96, 64), (128, 160)]:  # every stage's map above 1x1 (torch's export specializes 1s)
         x = torch.rand(1, 3, 3, *size)
         with torch.no_grad():
-            want, gots = model(x), [compiled(x), program.module()(x)]
-        for got in gots:
-            for u, v in zip(got.center + got.aux + [got.reg_loss], want.center + want.aux + [want.reg_loss]):
-                torch.testing.assert_close(u, v, rtol=1e-4, atol=1e-5)
+            want, got = model(x), program.module()(x)
+        for u, v in zip(got.center + got.aux + [got.reg_loss], want.center + want.aux + [want.reg_loss]):
+            torch.testing.assert_close(u, v, rtol=1e-4, atol=1e-5)
 
 
 def test_example_runs(tmp_path: Path) -> None:
