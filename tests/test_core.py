@@ -383,6 +383,7 @@ def test_export_succeeds():
 def test_export_with_dynamic_batch_views_and_map_size(layout):
     """One exported program serves other batch sizes, view counts and map sizes: nothing in the block
     specializes a size (a split by quotients of sizes once fixed h and w to the example's)."""
+    torch.manual_seed(0)
     block = randomize(FoPASM(16), 2).eval()
     dim = torch.export.Dim
     b, a, h, w = dim("b", min=1, max=16), dim("a", min=2, max=9), dim("h", min=2, max=64), dim("w", min=2, max=64)
