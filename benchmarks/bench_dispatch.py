@@ -65,15 +65,10 @@ def count_ops(fn: Callable[[], object]) -> int:
 def steps(impl: str):
     """``fopasm.impl`` for ``flat``, ``blocked``, ``auto``, and ``flat-cuda``: the flat path with the steps of
     every device but the CPU, counted on the CPU."""
-    from fopasm import _flat
+    from fopasm._flat import cpu_steps
 
-    old = _flat.CPU_STEPS
-    _flat.CPU_STEPS = impl != "flat-cuda"
-    try:
-        with fopasm.impl("flat" if impl == "flat-cuda" else impl):
-            yield
-    finally:
-        _flat.CPU_STEPS = old
+    with cpu_steps(impl != "flat-cuda"), fopasm.impl("flat" if impl == "flat-cuda" else impl):
+        yield
 
 
 def block_counts(channels: int = 64, size: tuple[int, int] = (120, 160), views: int = 5,

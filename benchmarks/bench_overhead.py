@@ -157,7 +157,7 @@ def main() -> None:
         ci = median_interval(r)
         return {"median": statistics.median(r), "min": r[0], "max": r[-1], "ci95": ci}
 
-    ratios = {**({"forward": paired(fwd)} if fwd else {}), **({"train": paired(train)} if train else {})}
+    ratios = {name: paired(t) for name, t in (("forward", fwd), ("train", train)) if t}
 
     rows = [
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],

@@ -31,15 +31,10 @@ def path(request):
     """Every property below holds on every execution path (``fopasm.impl``): whole tensors, pixel blocks, and
     whole tensors with the steps every device but the CPU takes (``torch.logsumexp``, ``native_dropout``,
     GEMMs of any width: the path GPU users train on, here on the CPU)."""
-    from fopasm import _flat
+    from fopasm._flat import cpu_steps
 
-    old = _flat.CPU_STEPS
-    _flat.CPU_STEPS = request.param != "flat-gpu-steps"
-    try:
-        with fopasm.impl("blocked" if request.param == "blocked" else "flat"):
-            yield request.param
-    finally:
-        _flat.CPU_STEPS = old
+    with cpu_steps(request.param != "flat-gpu-steps"), fopasm.impl("blocked" if request.param == "blocked" else "flat"):
+        yield request.param
 
 
 def keep_masks(path, seed, p, center_shape, aux_shape):
@@ -118,6 +113,15 @@ def reference_grads(block, center, aux, keep=None):
     gc, ga = (torch.randn(t.shape, generator=g).to(t.dtype) for t in out[:2])
     loss = (out[0] * gc).sum() + (out[1] * ga).sum() + 3.0 * out[2]
     return [t.detach() for t in out], torch.autograd.grad(loss, [center, aux] + params, allow_unused=True)
+
+
+def gamma_terms(block, x, y, out):
+    """``sum |g * r_drop|`` over every element, the magnitudes of the terms of gamma's gradient in
+    :func:`block_grads` (its output gradients ``g``), from the outputs: ``r_drop = (out - in) / gamma``."""
+    g = torch.Generator().manual_seed(0)  # the output gradients of block_grads
+    gc, ga = (torch.randn(t.shape, generator=g).double() for t in out[:2])
+    terms = (gc * (out[0].double() - x.double())).abs().sum() + (ga * (out[1].double() - y.double())).abs().sum()
+    return terms.item() / abs(block.subspace.gamma.item())
 
 
 def block_grads(block, center, aux):
@@ -204,10 +208,7 @@ def test_float32_matches_reference_with_dropout(path, b, a, c, hw, seed, drop):
     # gamma's gradient sums g * r_drop over every element of every view, and the terms cancel (|sum| ~1
     # from terms summing to ~1e4 in magnitude), so its error is measured against the terms' magnitudes:
     # sum |g * r_drop| = sum |g * (out - in)| / |gamma|, from the reference, and 16 float32 epsilons of it.
-    g = torch.Generator().manual_seed(0)  # the output gradients of block_grads and reference_grads
-    gc, ga = (torch.randn(t.shape, generator=g).double() for t in want[:2])
-    terms = ((gc * (want[0] - center.double())).abs().sum() + (ga * (want[1] - aux.double())).abs().sum())
-    terms = terms.item() / abs(block.subspace.gamma.item())
+    terms = gamma_terms(block, center, aux, want)
     err = abs(got_grads[gi].item() - want_grads[gi].item())
     assert err <= 16 * torch.finfo(torch.float32).eps * max(terms, 1.0), (err, terms)
 
@@ -402,15 +403,6 @@ def test_block_finite_under_bf16_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = block(x, y)
     assert all(torch.isfinite(t).all() for t in out)
-
-
-def gamma_terms(block, x, y, out):
-    """``sum |g * r_drop|`` over every element, the magnitudes of the terms of gamma's gradient in
-    :func:`block_grads` (its output gradients ``g``), from the outputs: ``r_drop = (out - in) / gamma``."""
-    g = torch.Generator().manual_seed(0)  # the output gradients of block_grads
-    gc, ga = (torch.randn(t.shape, generator=g).double() for t in out[:2])
-    terms = (gc * (out[0].double() - x.double())).abs().sum() + (ga * (out[1].double() - y.double())).abs().sum()
-    return terms.item() / abs(block.subspace.gamma.item())
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "fp16"])

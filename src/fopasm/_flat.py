@@ -38,7 +38,9 @@ Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); output
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 from torch import Tensor
@@ -51,11 +53,22 @@ __all__ = ["flat_block"]
 
 #: Use the CPU's own steps (floored log-sum-exp, 16-bit dropout masks, no narrow GEMMs) on CPU tensors in
 #: eager mode.
-#: ``benchmarks/bench_dispatch.py`` turns it off to count, on a CPU, what every other device runs, and
-#: ``tests/test_core.py`` to check those steps against the per-view reference.
+#: ``benchmarks/bench_dispatch.py`` turns it off (:func:`cpu_steps`) to count, on a CPU, what every other
+#: device runs, and ``tests/test_core.py`` to check those steps against the per-view reference.
 CPU_STEPS = True
 #: Output (or input) channels below which a token GEMM is narrow for the CPU's BLAS (see :func:`_lin`).
 NARROW = 16
+
+
+@contextlib.contextmanager
+def cpu_steps(enabled: bool) -> Iterator[None]:
+    """Within a ``with`` block, take the CPU's own steps on CPU tensors (``True``) or every other device's."""
+    global CPU_STEPS
+    old, CPU_STEPS = CPU_STEPS, enabled
+    try:
+        yield
+    finally:
+        CPU_STEPS = old
 
 
 def _token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor]:
