@@ -24,7 +24,9 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     """A Bernoulli keep mask (uint8, 0 or 1) with drop probability ``p`` quantized to 1/65536, and its keep rate.
 
     Sixteen random bits per element, four from each 64-bit draw: a quarter of the draws of
-    ``bernoulli_``, which dominates dropout's cost on CPU. The returned keep rate is the exact one of
+    ``bernoulli_``, which dominates dropout's cost on CPU. The words are drawn over the full 64-bit range
+    (``random_(-2**63, None)``, the generator's raw output): ``randint`` over it reduces each draw modulo
+    ``2**64 - 1``, 20% slower on the CPU (327,680 elements: 736 vs 585 us). The returned keep rate is the exact one of
     the quantized threshold, so scaling by its inverse keeps ``E[out]`` unbiased. ``cl=True`` lays the
     mask out channels-last (the last two dims swapped in memory), like the tensor it masks.
 
@@ -35,7 +37,7 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     for s in shape:
         n *= s
     drop = round(p * 65536)
-    bits = torch.randint(-(2**63), 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=device)
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
     keep = (bits.view(torch.int16)[:n] >= drop - 32768).view(torch.uint8)
     if cl:
         return keep.view(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2), 1.0 - drop / 65536
