@@ -26,9 +26,9 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     Sixteen random bits per element, four from each 64-bit draw: a quarter of the draws of
     ``bernoulli_``, which dominates dropout's cost on CPU. The words are drawn over the full 64-bit range
     (``random_(-2**63, None)``, the generator's raw output): ``randint`` over it reduces each draw modulo
-    ``2**64 - 1``, 20% slower on the CPU (327,680 elements: 736 vs 585 us). The returned keep rate is the exact one of
-    the quantized threshold, so scaling by its inverse keeps ``E[out]`` unbiased. ``cl=True`` lays the
-    mask out channels-last (the last two dims swapped in memory), like the tensor it masks.
+    ``2**64 - 1``, 20% slower on the CPU (327,680 elements: 736 vs 585 us). The returned keep rate is the
+    exact one of the quantized threshold, so scaling by its inverse keeps ``E[out]`` unbiased. ``cl=True``
+    lays the mask out channels-last (the last two dims swapped in memory), like the tensor it masks.
 
     The comparison's bool result viewed as uint8 (the same bytes): on the CPU, torch 2.14 converts or
     multiplies a bool tensor into float 5-15x slower than a uint8 one (262k elements: 456 vs 31 us).
