@@ -1,7 +1,7 @@
 """FoP-ASM on one GPU, in one run of at most 8 minutes: the block, the whole models, their operators.
 
-    python benchmarks/gpu_suite.py [--device cuda] [--budget-s 450] [--out DIR]
-    python benchmarks/gpu_suite.py --smoke --out /tmp/suite     # the same code on the CPU, tiny sizes (~2 min)
+    python benchmarks/gpu_suite.py [--device cuda] [--budget-s 450] [--out DIR] [--sections SECTION ...]
+    python benchmarks/gpu_suite.py --smoke --out /tmp/suite   # the same code on the CPU, tiny sizes (~1.5 min)
 
 Sections, in this order (each written to ``results/gpu_<device name>.{md,json}`` as it finishes, so a
 run cut short keeps what it measured):
@@ -20,14 +20,20 @@ run cut short keeps what it measured):
    batch 1 (no memory figures), compile time apart, and the compiled logits' largest difference from eager.
 
 ``--budget-s`` is checked before every unit of work: a unit whose estimated time (the last like unit's
-time, else a guess) does not fit is skipped and recorded as skipped.
+time, else a guess) does not fit is skipped and recorded as skipped. ``--sections`` runs only the sections
+named (a rerun of one that failed, say); the others are written as not selected. ``--smoke`` shares its
+sections out among ``--jobs`` processes (default 2: most of its time is Dynamo tracing the two compiled
+sections, ~1 min each on a 2-core CPU) and merges their results; a timed run always takes one.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 import traceback
@@ -46,15 +52,15 @@ from fopasm import FoPASM
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 SECTIONS = ["block", "models_fp32", "ops", "models_bf16", "models_fp16", "compiled_fp32", "compiled_bf16"]
-FULL = {"size": (480, 640), "variants": ["b2", "b4"], "batches": [1, 2], "stages": STAGES,
+FULL = {"size": (480, 640), "views": 5, "variants": ["b2", "b4"], "batches": [1, 2], "stages": STAGES,
         "repeats": 10, "warmup": 3, "backend": "inductor", "guess_s": {"compiled": 150.0}}
 # MiT-B0 at 64x64: its stage maps 16x16 .. 2x2, channels 32/64/160/256. Compile backend "eager": Dynamo's
 # capture alone (graph breaks, guards, the block's path under tracing), about 17 s per model here against
 # 50 s for "aot_eager"; tests/test_compile_lfx.py checks AOT autograd's graphs against eager.
-SMOKE = {"size": (64, 64), "variants": ["b0"], "batches": [1], "repeats": 2, "warmup": 1,
+SMOKE = {"size": (64, 64), "views": 5, "variants": ["b0"], "batches": [1], "repeats": 2, "warmup": 1,
          "stages": [(32, 16, 16), (64, 8, 8), (160, 4, 4), (256, 2, 2)], "backend": "eager",
          "guess_s": {"compiled": 20.0}}
-VIEWS, CLASSES = 5, 14
+CLASSES = 14
 
 
 class Budget:
@@ -107,24 +113,25 @@ def block_unit(shape, cfg, device) -> dict:
     with torch.no_grad():
         block.gamma.fill_(0.5)  # gamma != 0: the update is really computed
     center = torch.randn(1, c, h, w, device=device)
-    aux = torch.randn(1, VIEWS - 1, c, h, w, device=device)
+    views = cfg["views"]
+    aux = torch.randn(1, views - 1, c, h, w, device=device)
     timing = partial(event_times, repeats=cfg["repeats"], warmup=cfg["warmup"], device=device)
     block.eval()
     with torch.no_grad():
         fwd = timing({"fopasm": partial(block, center, aux),
-                      "gemms": GemmFloor(block, VIEWS, h * w, device, grad=False).forward})
+                      "gemms": GemmFloor(block, views, h * w, device, grad=False).forward})
     block.train()
     inputs = (center.clone().requires_grad_(), aux.clone().requires_grad_())
     grads = (torch.randn_like(center), torch.randn_like(aux))
     train = timing({"fopasm": partial(block_train_step, block, *inputs, grads),
-                    "gemms": GemmFloor(block, VIEWS, h * w, device, grad=True).train_step})
+                    "gemms": GemmFloor(block, views, h * w, device, grad=True).train_step})
     return {"shape": f"{c}x{h}x{w}", "forward": fwd, "train": train,
             "forward_ratio": paired_ratio(fwd, "fopasm", "gemms"), "train_ratio": paired_ratio(train, "fopasm", "gemms")}
 
 
 def batch_of(cfg, batch: int, device):
     torch.manual_seed(1)
-    x = torch.randn(batch, VIEWS, 3, *cfg["size"], device=device)
+    x = torch.randn(batch, cfg["views"], 3, *cfg["size"], device=device)
     return x, torch.randint(0, CLASSES, (batch, *cfg["size"]), device=device)
 
 
@@ -164,7 +171,7 @@ def autocast(device, dtype):
 def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> dict:
     """LFX vs CMNeXt: forward, training step, peak memory (and compile time when ``compiled``)."""
     x, target = batch_of(cfg, batch, device)
-    eager = {name: build(name, variant, VIEWS, device) for name in ("lfx", "cmnext")}
+    eager = {name: build(name, variant, cfg["views"], device) for name in ("lfx", "cmnext")}
     row = {"variant": variant, "batch": batch}
     if compiled:
         models = {name: torch.compile(m, backend=cfg["backend"]) for name, m in eager.items()}
@@ -210,7 +217,7 @@ def ops_unit(variant, cfg, device) -> dict:
     x, target = batch_of(cfg, 1, device)
     row = {"variant": variant, "ops": {}, "kernels": {}}
     for name in ("lfx", "cmnext"):
-        model = build(name, variant, VIEWS, device)
+        model = build(name, variant, cfg["views"], device)
 
         def fwd_bwd(model=model):
             model.train()
@@ -270,7 +277,7 @@ def section_table(name: str, rows: list[dict]) -> str:
 def markdown(data: dict) -> str:
     cfg = data["config"]
     lines = [f"# FoP-ASM on {data['device_name']}", "",
-             f"{cfg['size'][0]}x{cfg['size'][1]} input, {VIEWS} views, {CLASSES} classes; medians of "
+             f"{cfg['size'][0]}x{cfg['size'][1]} input, {cfg['views']} views, {CLASSES} classes; medians of "
              f"{cfg['repeats']} alternating runs after {cfg['warmup']} warm-up runs; ratios are medians of the "
              f"per-round ratios (LFX/CMNeXt, block/GEMMs). Memory: peak `max_memory_allocated` above the "
              f"memory in use before the run (on the CPU, resident-set growth: rough). Compile backend "
@@ -329,33 +336,29 @@ def sanitized(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--budget-s", type=float, default=450.0, help="seconds for the whole run (default 450)")
-    parser.add_argument("--smoke", action="store_true", help="tiny sizes, MiT-B0, compile backend eager (for CI on the CPU)")
-    parser.add_argument("--out", type=Path, help="results folder (default benchmarks/results; a temporary one with --smoke)")
-    parser.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
-    args = parser.parse_args()
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: CUDA is not available here (use --device cpu, or --smoke)")
-    torch.set_num_threads(args.threads)
-    cfg = SMOKE if args.smoke else FULL
-    _common.RESULTS = args.out or (Path(tempfile.mkdtemp(prefix="gpu_suite_")) if args.smoke else _common.RESULTS)
-    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    name = f"gpu_{sanitized(device_name)}"
-    budget = Budget(args.budget_s, cfg["guess_s"])
-    data = {"device_name": device_name, "smoke": args.smoke, "budget_s": args.budget_s, "elapsed_s": 0.0,
-            "config": {k: v for k, v in cfg.items() if k != "guess_s"}, "machine": machine(args.threads),
-            "sections": {s: {"status": "pending", "about": ABOUT[s], "rows": [], "skipped": [], "failed": []} for s in SECTIONS}}
-    todo = units(cfg)
+#: Rough relative cost of a section's units, to share them out among ``--jobs`` processes.
+WEIGHT = {"block": 0.1, "ops": 0.2, "models": 1.0, "compiled": 5.0}
+
+
+def share_out(sections: list[str], todo: list, jobs: int) -> list[list[str]]:
+    """``sections`` in at most ``jobs`` groups of about equal weight (heaviest first, each to the lightest)."""
+    cost = {s: sum(WEIGHT[s.split("_")[0]] for sec, _, _ in todo if sec == s) for s in sections}
+    groups: list[list[str]] = [[] for _ in range(min(jobs, len(sections)))]
+    for s in sorted(sections, key=lambda s: -cost[s]):
+        min(groups, key=lambda g: sum(cost[x] for x in g)).append(s)
+    return [sorted(g, key=SECTIONS.index) for g in groups if g]
+
+
+def run_units(todo: list, data: dict, budget: Budget, name: str, device: torch.device,
+              budget_s: float) -> Path:
+    """Each unit in turn (or skipped, over budget), the results written after every one."""
+    path = write_results(name, markdown(data), data)
     for section, unit, thunk in todo:
         sec = data["sections"][section]
         kind = section.split("_")[0]  # the estimate: the last unit's time of the same kind (models_*: one kind)
         if not budget.fits(kind):
-            sec["skipped"].append({"unit": unit, "reason": f"over budget: {budget.elapsed():.0f} s used, "
-                                                           f"~{budget.last.get(kind, 0):.0f} s needed of {args.budget_s:.0f}"})
+            need = f"~{budget.last.get(kind, 0):.0f} s needed of {budget_s:.0f}"
+            sec["skipped"].append({"unit": unit, "reason": f"over budget: {budget.elapsed():.0f} s used, {need}"})
         else:
             t0 = time.perf_counter()
             try:
@@ -370,7 +373,75 @@ def main() -> None:
                 ("partial" if sec["rows"] else "skipped")
         data["elapsed_s"] = budget.elapsed()
         path = write_results(name, markdown(data), data)
-    print(path)
+    return path
+
+
+def run_jobs(groups: list[list[str]], args, data: dict, name: str, budget: Budget) -> Path:
+    """The smoke run's section groups in parallel child processes (``--jobs``), merged into one result."""
+    with tempfile.TemporaryDirectory(prefix="gpu_suite_jobs_") as tmp:
+        children = []
+        for k, group in enumerate(groups):
+            out = Path(tmp) / str(k)
+            out.mkdir()
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--smoke", "--jobs", "1", "--child",
+                   "--device", args.device, "--budget-s", str(args.budget_s), "--threads", str(args.threads),
+                   "--out", str(out), "--sections", *group]
+            with open(out / "stderr.txt", "w") as err:  # a file, not a pipe: a chatty child never blocks
+                children.append((group, out, subprocess.Popen(cmd, stderr=err)))
+        for group, out, proc in children:
+            proc.wait()
+            err = (out / "stderr.txt").read_text()
+            sys.stderr.write(err)
+            result = out / f"{name}.json"
+            if result.exists():
+                for s in group:
+                    data["sections"][s] = json.loads(result.read_text())["sections"][s]
+            else:  # the child died before writing anything: its sections say how
+                for s in group:
+                    data["sections"][s].update(status="failed", failed=[
+                        {"unit": "all", "error": f"job exited {proc.returncode}: {err.strip()[-500:]}"}])
+    data["elapsed_s"] = budget.elapsed()
+    return write_results(name, markdown(data), data)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--budget-s", type=float, default=450.0, help="seconds for the whole run (default 450)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes, MiT-B0, compile backend eager (for CI on the CPU)")
+    parser.add_argument("--out", type=Path, help="results folder (default benchmarks/results; a temporary one with --smoke)")
+    parser.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=SECTIONS, metavar="SECTION",
+                        help=f"run only these sections (default all: {' '.join(SECTIONS)}); the others are "
+                             "written as not selected")
+    parser.add_argument("--jobs", type=int, help="with --smoke: processes that share out the sections "
+                                                 "(default 2); timed runs always take one")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # one of --jobs' processes
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: CUDA is not available here (use --device cpu, or --smoke)")
+    jobs = args.jobs if args.jobs is not None else (2 if args.smoke else 1)
+    if jobs < 1 or (jobs > 1 and not args.smoke):
+        parser.error(f"--jobs {jobs}: runs side by side disturb each other's timings, so more than one job "
+                     "is for --smoke only, and at least one is needed")
+    torch.set_num_threads(args.threads)
+    cfg = SMOKE if args.smoke else FULL
+    _common.RESULTS = args.out or (Path(tempfile.mkdtemp(prefix="gpu_suite_")) if args.smoke else _common.RESULTS)
+    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    name = f"gpu_{sanitized(device_name)}"
+    budget = Budget(args.budget_s, cfg["guess_s"])
+    selected = [s for s in SECTIONS if s in args.sections]
+    data = {"device_name": device_name, "smoke": args.smoke, "budget_s": args.budget_s, "elapsed_s": 0.0,
+            "config": {k: v for k, v in cfg.items() if k != "guess_s"}, "machine": machine(args.threads),
+            "sections": {s: {"status": "pending" if s in selected else "not selected", "about": ABOUT[s],
+                             "rows": [], "skipped": [], "failed": []} for s in SECTIONS}}
+    todo = [u for u in units(cfg) if u[0] in selected]
+    groups = share_out(selected, todo, jobs)
+    path = run_jobs(groups, args, data, name, budget) if len(groups) > 1 else \
+        run_units(todo, data, budget, name, device, args.budget_s)
+    if not args.child:
+        print(path)
     if any(sec["failed"] for sec in data["sections"].values()):
         raise SystemExit("some units failed: see FAILED in " + str(path))
 

@@ -45,3 +45,24 @@ def test_budget_skips_and_records_what_does_not_fit(tmp_path):
         sec = data["sections"][name]
         assert sec["status"] == "skipped" and not sec["rows"] and sec["skipped"], name
         assert all("over budget" in s["reason"] for s in sec["skipped"])
+
+
+def test_sections_runs_only_those_named_and_writes_the_rest_as_not_selected(tmp_path):
+    run = subprocess.run([sys.executable, str(SUITE), "--smoke", "--device", "cpu", "--out", str(tmp_path),
+                          "--sections", "ops", "block", "--jobs", "1"], capture_output=True, text=True,
+                         cwd=SUITE.parent, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    data = json.loads((tmp_path / "gpu_cpu.json").read_text())
+    for name, sec in data["sections"].items():
+        if name in ("block", "ops"):
+            assert sec["status"] == "done" and sec["rows"], name
+        else:
+            assert sec["status"] == "not selected" and not sec["rows"] and not sec["skipped"], name
+    assert "## models_fp32 (not selected)" in (tmp_path / "gpu_cpu.md").read_text()
+
+
+def test_more_than_one_job_is_refused_for_a_timed_run(tmp_path):
+    cmd = [sys.executable, str(SUITE), "--device", "cpu", "--out", str(tmp_path), "--jobs", "2"]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=SUITE.parent, timeout=120)
+    assert run.returncode == 2 and "--jobs 2" in run.stderr and "--smoke only" in run.stderr, run.stderr
+    assert not list(tmp_path.iterdir())  # refused before anything was written
