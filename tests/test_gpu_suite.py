@@ -1,4 +1,5 @@
-"""benchmarks/gpu_suite.py --smoke: the GPU suite's code runs on the CPU and writes every section."""
+"""benchmarks/gpu_suite.py --smoke: the GPU suite's code runs on the CPU and writes every section; its
+options; benchmarks/gpu_session.sh, the one device call that runs it on a GPU."""
 
 import json
 import os
@@ -7,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 SUITE = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_suite.py"
 SECTIONS = ["block", "models_fp32", "ops", "models_bf16", "models_fp16", "compiled_fp32", "compiled_bf16"]
@@ -66,3 +68,15 @@ def test_more_than_one_job_is_refused_for_a_timed_run(tmp_path):
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=SUITE.parent, timeout=120)
     assert run.returncode == 2 and "--jobs 2" in run.stderr and "--smoke only" in run.stderr, run.stderr
     assert not list(tmp_path.iterdir())  # refused before anything was written
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_gpu_session_script_refuses_without_cuda_and_names_the_smoke_check(tmp_path):
+    """benchmarks/gpu_session.sh (one device call: CUDA tests, then the suite) stops before writing anything
+    when there is no GPU, rather than running the full suite on the CPU for hours."""
+    script = SUITE.parent / "gpu_session.sh"
+    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # this interpreter as `python`
+    env = {**os.environ, "OUT": str(tmp_path), "PATH": path}
+    run = subprocess.run(["bash", str(script)], capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 2 and "no CUDA device" in run.stderr and "--smoke" in run.stderr, run.stderr
+    assert not list(tmp_path.iterdir())
