@@ -394,8 +394,9 @@ def run_jobs(groups: list[list[str]], args, data: dict, name: str, budget: Budge
             sys.stderr.write(err)
             result = out / f"{name}.json"
             if result.exists():
+                done = json.loads(result.read_text())["sections"]
                 for s in group:
-                    data["sections"][s] = json.loads(result.read_text())["sections"][s]
+                    data["sections"][s] = done[s]
             else:  # the child died before writing anything: its sections say how
                 for s in group:
                     data["sections"][s].update(status="failed", failed=[

@@ -429,8 +429,8 @@ def test_block_under_cpu_autocast_is_close_to_float32(dtype, seed):
     gi = 2 + [n for n, _ in block.named_parameters()].index("subspace.gamma")
     others = [i for i in range(len(got_grads)) if i != gi]
     assert_all_close([got_grads[i] for i in others], [want_grads[i] for i in others], scaled=2 * tol)
-    err = abs(got_grads[gi].item() - want_grads[gi].item())
-    assert err <= tol / 10 * gamma_terms(block, x, y, want), (err, gamma_terms(block, x, y, want))
+    err, terms = abs(got_grads[gi].item() - want_grads[gi].item()), gamma_terms(block, x, y, want)
+    assert err <= tol / 10 * terms, (err, terms)
 
 
 def test_center_only_and_none_aux():

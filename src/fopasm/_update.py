@@ -12,6 +12,8 @@ Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1,
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -33,9 +35,7 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     The comparison's bool result viewed as uint8 (the same bytes): on the CPU, torch 2.14 converts or
     multiplies a bool tensor into float 5-15x slower than a uint8 one (262k elements: 456 vs 31 us).
     """
-    n = 1
-    for s in shape:
-        n *= s
+    n = math.prod(shape)
     drop = round(p * 65536)
     bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
     keep = (bits.view(torch.int16)[:n] >= drop - 32768).view(torch.uint8)
