@@ -55,3 +55,12 @@ def test_readme_core_effects_table_is_what_the_results_files_say():
             assert sum(base["MAE"]) / len(base["MAE"]) <= 0.6 * chance["chance_MAE"], path.name
             assert sum(base["maxF"]) / len(base["maxF"]) >= chance["chance_maxF"] + 0.2, path.name
         assert all(len(data["rows"][r]["seeds"]) >= 5 for r in plot_core_effects.ROWS + ("cmnext",)), path.name
+
+
+def test_ci_runs_the_readme_test_command():
+    """.ci/run installs and tests exactly as the README's set-up command does (after creating its venv)."""
+    setup = next(line for block in re.findall(r"```bash\n(.*?)```", README, flags=re.S)
+                 for line in block.splitlines() if "python -m pytest" in line)
+    command = setup.split(" && ", 2)[-1]  # what follows creating and activating the venv
+    assert command.startswith("pip install") and "python -m pytest" in command, setup
+    assert command in (ROOT / ".ci" / "run").read_text(), f".ci/run does not run the README's {command!r}"
