@@ -1,5 +1,5 @@
-"""The README's Python examples run as written, its cost table matches what block_cost.py prints, and its
-"Does FoP-ASM help?" table is what the committed results files say."""
+"""The README's Python examples run as written, its cost table matches what block_cost.py prints, its
+"Does FoP-ASM help?" table is what the committed results files say, and .ci/run runs its test command."""
 
 import json
 import re
