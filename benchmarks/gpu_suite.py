@@ -349,15 +349,14 @@ def share_out(sections: list[str], todo: list, jobs: int) -> list[list[str]]:
     return [sorted(g, key=SECTIONS.index) for g in groups if g]
 
 
-def run_units(todo: list, data: dict, budget: Budget, name: str, device: torch.device,
-              budget_s: float) -> Path:
+def run_units(todo: list, data: dict, budget: Budget, name: str, device: torch.device) -> Path:
     """Each unit in turn (or skipped, over budget), the results written after every one."""
     path = write_results(name, markdown(data), data)
     for section, unit, thunk in todo:
         sec = data["sections"][section]
         kind = section.split("_")[0]  # the estimate: the last unit's time of the same kind (models_*: one kind)
         if not budget.fits(kind):
-            need = f"~{budget.last.get(kind, 0):.0f} s needed of {budget_s:.0f}"
+            need = f"~{budget.last.get(kind, 0):.0f} s needed of {budget.seconds:.0f}"
             sec["skipped"].append({"unit": unit, "reason": f"over budget: {budget.elapsed():.0f} s used, {need}"})
         else:
             t0 = time.perf_counter()
@@ -366,8 +365,9 @@ def run_units(todo: list, data: dict, budget: Budget, name: str, device: torch.d
             except Exception as err:  # recorded, and the run goes on: one failure loses no other section
                 traceback.print_exc()
                 sec["failed"].append({"unit": unit, "error": f"{type(err).__name__}: {err}"})
-            budget.took(kind, time.perf_counter() - t0)
-            print(f"{section} {unit}: {time.perf_counter() - t0:.1f} s{summary(sec['rows'][-1:])}", flush=True)
+            took = time.perf_counter() - t0
+            budget.took(kind, took)
+            print(f"{section} {unit}: {took:.1f} s{summary(sec['rows'][-1:])}", flush=True)
         if len(sec["rows"]) + len(sec["skipped"]) + len(sec["failed"]) == sum(s == section for s, _, _ in todo):
             sec["status"] = "failed" if sec["failed"] else "done" if not sec["skipped"] else \
                 ("partial" if sec["rows"] else "skipped")
@@ -440,7 +440,7 @@ def main() -> None:
     todo = [u for u in units(cfg) if u[0] in selected]
     groups = share_out(selected, todo, jobs)
     path = run_jobs(groups, args, data, name, budget) if len(groups) > 1 else \
-        run_units(todo, data, budget, name, device, args.budget_s)
+        run_units(todo, data, budget, name, device)
     if not args.child:
         print(path)
     if any(sec["failed"] for sec in data["sections"].values()):
