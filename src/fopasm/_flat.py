@@ -91,11 +91,11 @@ def _to_maps(t: Tensor, *shapes: torch.Size) -> tuple[Tensor, ...]:
     Views, no copies; split in memory order, so each map's gradient comes back in its layout.
     """
     if t.dim() == 3:  # (views, n, c) with the pixels contiguous: NCHW
-        parts = t.transpose(-1, -2).split([math.prod(s[:-3]) for s in shapes])  # products, not quotients:
+        parts = t.transpose(-1, -2).split_with_sizes([math.prod(s[:-3]) for s in shapes])  # products, not quotients:
         # under symbolic shapes (torch.export, dynamic compiles) a quotient of sizes specializes them
         return tuple(p.reshape(s) for p, s in zip(parts, shapes))
-    parts = t.split([math.prod(s[:-3]) * s[-2] * s[-1] for s in shapes])  # token rows: NHWC
-    return tuple(p.view(*s[:-3], *s[-2:], s[-3]).movedim(-1, -3) for p, s in zip(parts, shapes))
+    parts = t.split_with_sizes([math.prod(s[:-3]) * s[-2] * s[-1] for s in shapes])  # token rows: NHWC
+    return tuple(p.view(*s[:-3], s[-2], s[-1], s[-3]).movedim(-1, -3) for p, s in zip(parts, shapes))
 
 
 def _dense(*ts: Tensor) -> tuple[Tensor, ...]:
@@ -121,17 +121,22 @@ def _lin(x: Tensor, w: Tensor, b: Tensor | None = None, acc: Tensor | None = Non
     ~0.1 ms), in forward or backward. A narrow output (a down-projection to ``hidden_dim`` or ``rank``
     channels) is computed transposed, ``(w @ x^T)^T``: a channel-major view whose backward autograd
     computes in the wide forms too, handing ``x`` its gradient in ``x``'s layout (an ``acc`` must then
-    be such a view). From a narrow input (an up-projection) ``w^T`` enters as a row-major copy, so that
-    autograd computes ``w``'s gradient as ``x^T @ dL/dy``, ``o`` columns wide, not ``(dL/dy^T @ x)^T``.
+    be such a view). From a narrow input (an up-projection) ``w^T`` enters as a row-major copy when ``w``
+    needs a gradient, so that autograd computes it as ``x^T @ dL/dy``, ``o`` columns wide, not ``(dL/dy^T @ x)^T``.
     """
-    w = w if w.dtype == x.dtype else w.to(x.dtype)
-    b = b if b is None or b.dtype == x.dtype else b.to(x.dtype)
+    if w.dtype != x.dtype:
+        w = w.to(x.dtype)
+    if b is not None and b.dtype != x.dtype:
+        b = b.to(x.dtype)
     if x.dim() == 2:
         o, i = w.shape
         if cpu and o < NARROW:
-            base = acc.t() if acc is not None else None if b is None else b[:, None]
-            return (torch.mm(w, x.t()) if base is None else torch.addmm(base, w, x.t())).t()
-        wt = w.t().contiguous() if cpu and i < NARROW else w.t()
+            if acc is not None:
+                return torch.addmm(acc.t(), w, x.t()).t()
+            return (torch.mm(w, x.t()) if b is None else torch.addmm(b.unsqueeze(1), w, x.t())).t()
+        wt = w.t()
+        if cpu and i < NARROW and w.requires_grad:  # only w's gradient needs the copy
+            wt = wt.contiguous()
         if acc is not None:
             return torch.addmm(acc, x, wt)
         return torch.mm(x, wt) if b is None else torch.addmm(b, x, wt)
