@@ -1,7 +1,8 @@
 """What FoP-ASM adds to CMNeXt: LFX-B2 against its CMNeXt-B2 baseline, side by side in one process.
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
-        [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--name overhead]
+        [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--block-share]
+        [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
@@ -11,6 +12,10 @@ warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the ru
 set's high-water mark above the one before the run (see ``_common.peak_memory_of``).
 ``--compile`` times both models under ``torch.compile`` (inductor; compiled in the warm-up runs, eval and
 training graphs each once) instead of eagerly, and skips peak memory.
+``--block-share`` also times LFX's FoP-ASM blocks inside each of its timed forwards (forward hooks around
+each block call; CUDA events on a GPU) and reports, per round, the blocks' time over CMNeXt's forward beside
+it and LFX's forward without its blocks over CMNeXt's: what the blocks cost, and whether anything around
+them does. The hooks add a few Python calls per block to LFX's timed forwards (microseconds).
 Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios and a
 distribution-free 95% interval of their median (``_common.median_interval``; from 6 rounds on).
 """
@@ -23,6 +28,7 @@ import os
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -39,6 +45,8 @@ from _common import (
     write_results,
 )
 from lfx.models import build_lfx
+
+from fopasm import FoPASM
 
 
 def build(name: str, variant: str, views: int, device: torch.device) -> torch.nn.Module:
@@ -65,6 +73,43 @@ def train_step_fn(model, x, target):
         loss.backward()
         opt.step()
     return step
+
+
+class BlockTimer:
+    """The time of a model's FoP-ASM block calls, summed per forward (forward hooks; CUDA events on a GPU)."""
+
+    def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.spans: list = []
+        self.blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
+        if not self.blocks:
+            raise ValueError("the model has no FoPASM blocks to time")
+        for block in self.blocks:
+            block.register_forward_pre_hook(self._start)
+            block.register_forward_hook(self._stop)
+
+    def _now(self):
+        if self.cuda:
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            return event
+        return time.perf_counter()
+
+    def _start(self, module, args) -> None:
+        self._t0 = self._now()
+
+    def _stop(self, module, args, output) -> None:
+        self.spans.append((self._t0, self._now()))
+
+    def take(self) -> float:
+        """Seconds spent in the blocks since the last ``take``."""
+        if self.cuda:
+            torch.cuda.synchronize()
+            total = sum(a.elapsed_time(b) for a, b in self.spans) / 1e3
+        else:
+            total = sum(b - a for a, b in self.spans)
+        self.spans.clear()
+        return total
 
 
 def peak_memory_child(args) -> None:
@@ -106,6 +151,8 @@ def main() -> None:
     parser.add_argument("--no-train", action="store_true", help="skip the training-step timing")
     parser.add_argument("--no-forward", action="store_true", help="skip the forward timing")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
+    parser.add_argument("--block-share", action="store_true",
+                        help="also time LFX's FoP-ASM blocks inside its timed forwards (forward hooks)")
     parser.add_argument("--compile", action="store_true",
                         help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -117,6 +164,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.child:
         return peak_memory_child(args)
+    if args.block_share and (args.compile or args.no_forward):
+        parser.error("--block-share times the blocks in the eager forward: it takes neither --compile nor --no-forward")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     models = {name: build(name, args.variant, args.views, device) for name in ("lfx", "cmnext")}
@@ -134,10 +183,20 @@ def main() -> None:
         return run
 
     fwd = None
+    blocks = None  # seconds in LFX's blocks in each of its forwards, warm-up ones first
     if not args.no_forward:
-        fwd = time_alternating({n: forward(m) for n, m in runs.items()}, repeats=args.repeats,
-                               warmup=args.warmup, device=device)
+        fns = {n: forward(m) for n, m in runs.items()}
+        if args.block_share:
+            timer, lfx_forward, blocks = BlockTimer(runs["lfx"], device), fns["lfx"], []
+
+            def timed_lfx():
+                lfx_forward()
+                blocks.append(timer.take())
+            fns["lfx"] = timed_lfx
+        fwd = time_alternating(fns, repeats=args.repeats, warmup=args.warmup, device=device)
         print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
+        if blocks is not None:
+            fwd["lfx"]["blocks"] = blocks = blocks[-args.repeats:]
     train = None
     if not args.no_train:
         train = time_alternating({n: train_step_fn(m, x, target) for n, m in runs.items()},
@@ -158,20 +217,37 @@ def main() -> None:
         return {"median": statistics.median(r), "min": r[0], "max": r[-1], "ci95": ci}
 
     ratios = {name: paired(t) for name, t in (("forward", fwd), ("train", train)) if t}
+    if blocks is not None:
+        def summary(values):
+            v = sorted(values)
+            return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
+        cm, lf = fwd["cmnext"]["all"], fwd["lfx"]["all"]
+        # per round: the blocks' time over CMNeXt's forward, and LFX's forward without them over CMNeXt's
+        ratios["blocks_share"] = summary(t / c for t, c in zip(blocks, cm))
+        ratios["forward_without_blocks"] = summary((t - s) / c for t, s, c in zip(lf, blocks, cm))
 
     rows = [
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
         ["GMACs", f"{macs['cmnext'] / 1e9:.2f}", f"{macs['lfx'] / 1e9:.2f}", pct(macs["lfx"], macs["cmnext"])],
     ]
-    def paired_row(label, r):
-        ci = "" if r["ci95"] is None else f", 95% interval of the median {pct(r['ci95'][0], 1)} to {pct(r['ci95'][1], 1)}"
+    def paired_row(label, r, base=1.0):
+        """``r``'s median, range and interval as percentages: of ``r`` over 1 (a ratio), or of ``r`` itself
+        (``base=0``: a share)."""
+        def p(v):
+            return pct(v + 1 - base, 1)
+        ci = "" if r["ci95"] is None else f", 95% interval of the median {p(r['ci95'][0])} to {p(r['ci95'][1])}"
         return [f"{label}, median of per-round ratios (range{'' if r['ci95'] is None else '; interval'})", "", "",
-                f"{pct(r['median'], 1)} (range {pct(r['min'], 1)} to {pct(r['max'], 1)}{ci})"]
+                f"{p(r['median'])} (range {p(r['min'])} to {p(r['max'])}{ci})"]
 
     if fwd:
         rows.append(["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
                      pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])])
         rows.append(paired_row("forward", ratios["forward"]))
+    if blocks is not None:
+        rows.append(["FoP-ASM blocks inside LFX's forward (ms, forward hooks)", "", f"{statistics.median(blocks) * 1e3:.1f}",
+                     ""])
+        rows.append(paired_row("the blocks' time over CMNeXt's forward", ratios["blocks_share"], base=0.0))
+        rows.append(paired_row("LFX's forward without its blocks over CMNeXt's", ratios["forward_without_blocks"]))
     if train:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])

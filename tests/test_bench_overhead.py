@@ -31,3 +31,23 @@ def test_forward_only_run_has_no_training_rows(tmp_path):
     md, data = _run(tmp_path, "--no-train")
     assert data["train"] is None and "training step" not in md and "forward (ms)" in md
     assert set(data["ratios"]) == {"forward"}
+
+
+def test_block_share_times_the_blocks_inside_lfx_forward(tmp_path):
+    md, data = _run(tmp_path, "--no-train", "--block-share")
+    blocks, lfx, cmnext = data["forward"]["lfx"]["blocks"], data["forward"]["lfx"]["all"], data["forward"]["cmnext"]["all"]
+    assert len(blocks) == len(lfx) == 6  # one per timed forward, the warm-up's dropped
+    assert all(0 < b < t for b, t in zip(blocks, lfx))  # four real block calls, inside the forward they were timed in
+    share = sorted(b / c for b, c in zip(blocks, cmnext))
+    rest = sorted((t - b) / c for t, b, c in zip(lfx, blocks, cmnext))
+    assert data["ratios"]["blocks_share"]["ci95"] == [share[0], share[-1]]
+    assert data["ratios"]["forward_without_blocks"]["min"] == rest[0]
+    assert "FoP-ASM blocks inside LFX's forward" in md and "without its blocks" in md
+
+
+def test_block_share_refuses_a_compiled_or_forwardless_run(tmp_path):
+    for flag in ("--compile", "--no-forward"):
+        run = subprocess.run([sys.executable, str(BENCH), "--block-share", flag, "--name", str(tmp_path / "x")],
+                             capture_output=True, text=True)
+        assert run.returncode == 2 and "--block-share" in run.stderr and flag in run.stderr, run.stderr
+        assert not (tmp_path / "x.md").exists()
