@@ -81,12 +81,11 @@ class BlockTimer:
     def __init__(self, model: torch.nn.Module, device: torch.device) -> None:
         self.cuda = device.type == "cuda"
         self.spans: list = []
-        self.blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
-        if not self.blocks:
+        blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
+        if not blocks:
             raise ValueError("the model has no FoPASM blocks to time")
-        for block in self.blocks:
-            block.register_forward_pre_hook(self._start)
-            block.register_forward_hook(self._stop)
+        self.handles = [h for b in blocks for h in (b.register_forward_pre_hook(self._start),
+                                                   b.register_forward_hook(self._stop))]
 
     def _now(self):
         if self.cuda:
@@ -110,6 +109,10 @@ class BlockTimer:
             total = sum(b - a for a, b in self.spans)
         self.spans.clear()
         return total
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
 
 
 def peak_memory_child(args) -> None:
@@ -196,6 +199,7 @@ def main() -> None:
         fwd = time_alternating(fns, repeats=args.repeats, warmup=args.warmup, device=device)
         print("forward", {n: v["median"] for n, v in fwd.items()}, flush=True)
         if blocks is not None:
+            timer.remove()
             fwd["lfx"]["blocks"] = blocks = blocks[-args.repeats:]
     train = None
     if not args.no_train:
@@ -209,18 +213,17 @@ def main() -> None:
     def pct(a, b):
         return f"{100 * (a / b - 1):+.2f}%"
 
+    def summary(values):
+        """Median, 95% interval of the median and range of per-round values."""
+        v = sorted(values)
+        return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
+
     def paired(t):
-        """Median, 95% interval of the median and range of the per-round ratios lfx/cmnext: adjacent runs,
-        so slow drift cancels."""
-        r = sorted(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
-        ci = median_interval(r)
-        return {"median": statistics.median(r), "min": r[0], "max": r[-1], "ci95": ci}
+        """:func:`summary` of the per-round ratios lfx/cmnext: adjacent runs, so slow drift cancels."""
+        return summary(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
 
     ratios = {name: paired(t) for name, t in (("forward", fwd), ("train", train)) if t}
     if blocks is not None:
-        def summary(values):
-            v = sorted(values)
-            return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
         cm, lf = fwd["cmnext"]["all"], fwd["lfx"]["all"]
         # per round: the blocks' time over CMNeXt's forward, and LFX's forward without them over CMNeXt's
         ratios["blocks_share"] = summary(t / c for t, c in zip(blocks, cm))
