@@ -37,7 +37,7 @@ def test_block_share_times_the_blocks_inside_lfx_forward(tmp_path):
     md, data = _run(tmp_path, "--no-train", "--block-share")
     blocks, lfx, cmnext = data["forward"]["lfx"]["blocks"], data["forward"]["lfx"]["all"], data["forward"]["cmnext"]["all"]
     assert len(blocks) == len(lfx) == 6  # one per timed forward, the warm-up's dropped
-    assert all(0 < b < t for b, t in zip(blocks, lfx))  # four real block calls, inside the forward they were timed in
+    assert all(0 < b < t for b, t in zip(blocks, lfx))  # the blocks ran, inside the forward they were timed in
     share = sorted(b / c for b, c in zip(blocks, cmnext))
     rest = sorted((t - b) / c for t, b, c in zip(lfx, blocks, cmnext))
     assert data["ratios"]["blocks_share"]["ci95"] == [share[0], share[-1]]
