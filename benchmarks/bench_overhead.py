@@ -2,7 +2,7 @@
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
         [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--block-share]
-        [--name overhead]
+        [--steady-allocator] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
@@ -16,6 +16,11 @@ training graphs each once) instead of eagerly, and skips peak memory.
 each block call; CUDA events on a GPU) and reports, per round, the blocks' time over CMNeXt's forward beside
 it and LFX's forward without its blocks over CMNeXt's: what the blocks cost, and whether anything around
 them does. The hooks add a few Python calls per block to LFX's timed forwards (microseconds).
+Each timed run's minor page faults are counted (the table gives the medians): with glibc's default, dynamic
+thresholds a process may settle at none or keep faulting thousands of pages a run, which costs both models
+time and differs from run to run. ``--steady-allocator`` keeps glibc from trimming the heap
+(``_common.steady_allocator``: the same as ``MALLOC_TRIM_THRESHOLD_=1073741824 MALLOC_MMAP_THRESHOLD_=33554432``
+in the environment) for the timed runs.
 Writes results/overhead.{md,json} (``--name`` picks another name), with the per-round LFX/CMNeXt ratios and a
 distribution-free 95% interval of their median (``_common.median_interval``; from 6 rounds on).
 """
@@ -41,6 +46,7 @@ from _common import (
     markdown_table,
     median_interval,
     peak_memory_of,
+    steady_allocator,
     time_alternating,
     write_results,
 )
@@ -156,6 +162,8 @@ def main() -> None:
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     parser.add_argument("--block-share", action="store_true",
                         help="also time LFX's FoP-ASM blocks inside its timed forwards (forward hooks)")
+    parser.add_argument("--steady-allocator", action="store_true",
+                        help="keep glibc from trimming the heap in the timed runs (no page faults once warm)")
     parser.add_argument("--compile", action="store_true",
                         help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -169,6 +177,8 @@ def main() -> None:
         return peak_memory_child(args)
     if args.block_share and (args.compile or args.no_forward):
         parser.error("--block-share times the blocks in the eager forward: it takes neither --compile nor --no-forward")
+    if args.steady_allocator and not steady_allocator():
+        parser.error("--steady-allocator needs glibc (mallopt), which this process does not have")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     models = {name: build(name, args.variant, args.views, device) for name in ("lfx", "cmnext")}
@@ -246,6 +256,7 @@ def main() -> None:
         rows.append(["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
                      pct(fwd["lfx"]["median"], fwd["cmnext"]["median"])])
         rows.append(paired_row("forward", ratios["forward"]))
+        rows.append(["minor page faults per forward (median)", fwd["cmnext"]["faults"], fwd["lfx"]["faults"], ""])
     if blocks is not None:
         rows.append(["FoP-ASM blocks inside LFX's forward (ms, forward hooks)", "", f"{statistics.median(blocks) * 1e3:.1f}",
                      ""])
@@ -255,6 +266,7 @@ def main() -> None:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
                      pct(train["lfx"]["median"], train["cmnext"]["median"])])
         rows.append(paired_row("training step", ratios["train"]))
+        rows.append(["minor page faults per training step (median)", train["cmnext"]["faults"], train["lfx"]["faults"], ""])
     for mode in ("forward", "train_step") if memory else ():
         rows.append([f"peak memory above weights and state, {mode.replace('_', ' ')} (MiB)", f"{memory['cmnext'][mode] / 2**20:.0f}",
                      f"{memory['lfx'][mode] / 2**20:.0f}", pct(memory["lfx"][mode], memory["cmnext"][mode])])

@@ -48,6 +48,14 @@ def test_block_share_times_the_blocks_inside_lfx_forward(tmp_path):
 def test_block_share_refuses_a_compiled_or_forwardless_run(tmp_path):
     for flag in ("--compile", "--no-forward"):
         run = subprocess.run([sys.executable, str(BENCH), "--block-share", flag, "--name", str(tmp_path / "x")],
-                             capture_output=True, text=True)
+                             check=False, capture_output=True, text=True)
         assert run.returncode == 2 and "--block-share" in run.stderr and flag in run.stderr, run.stderr
         assert not (tmp_path / "x.md").exists()
+
+
+def test_steady_allocator_run_records_it_and_counts_page_faults(tmp_path):
+    md, data = _run(tmp_path, "--no-train", "--steady-allocator")
+    assert data["machine"]["allocator"] == ["glibc mallopt: M_TRIM_THRESHOLD 1 GiB, M_MMAP_THRESHOLD 32 MiB"]
+    row = next(line for line in md.splitlines() if line.startswith("| minor page faults per forward"))
+    cells = [c.strip() for c in row.split("|")[2:4]]
+    assert cells == [str(data["forward"]["cmnext"]["faults"]), str(data["forward"]["lfx"]["faults"])]
