@@ -243,11 +243,10 @@ def main() -> None:
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
         ["GMACs", f"{macs['cmnext'] / 1e9:.2f}", f"{macs['lfx'] / 1e9:.2f}", pct(macs["lfx"], macs["cmnext"])],
     ]
-    def paired_row(label, r, base=1.0):
-        """``r``'s median, range and interval as percentages: of ``r`` over 1 (a ratio), or of ``r`` itself
-        (``base=0``: a share)."""
+    def paired_row(label, r, share=False):
+        """``r``'s median, range and interval as percentages: a ratio's excess over 1, or (``share``) ``r`` itself."""
         def p(v):
-            return pct(v + 1 - base, 1)
+            return f"{100 * v:+.2f}%" if share else pct(v, 1)
         ci = "" if r["ci95"] is None else f", 95% interval of the median {p(r['ci95'][0])} to {p(r['ci95'][1])}"
         return [f"{label}, median of per-round ratios (range{'' if r['ci95'] is None else '; interval'})", "", "",
                 f"{p(r['median'])} (range {p(r['min'])} to {p(r['max'])}{ci})"]
@@ -260,7 +259,7 @@ def main() -> None:
     if blocks is not None:
         rows.append(["FoP-ASM blocks inside LFX's forward (ms, forward hooks)", "", f"{statistics.median(blocks) * 1e3:.1f}",
                      ""])
-        rows.append(paired_row("the blocks' time over CMNeXt's forward", ratios["blocks_share"], base=0.0))
+        rows.append(paired_row("the blocks' time over CMNeXt's forward", ratios["blocks_share"], share=True))
         rows.append(paired_row("LFX's forward without its blocks over CMNeXt's", ratios["forward_without_blocks"]))
     if train:
         rows.append(["training step (ms)", f"{train['cmnext']['median'] * 1e3:.0f}", f"{train['lfx']['median'] * 1e3:.0f}",
