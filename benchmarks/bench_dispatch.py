@@ -13,8 +13,11 @@ Both paths of the block are counted: ``flat`` (whole tensors, the CUDA and small
 ``blocked`` (L2-sized pixel blocks, the CPU path for large maps); ``auto`` is what the CPU picks at that
 size. On the CPU the flat path takes two steps of its own (a floored log-sum-exp and 16-bit dropout
 masks, 4 operators more a block); ``flat, CUDA steps`` counts, on the CPU, the steps every other
-device takes (``torch.logsumexp``, ``torch.native_dropout``). Counts do not depend on the machine,
-only on the shapes (the blocked path's loops grow with the map).
+device takes (``torch.logsumexp``, ``torch.native_dropout``). A CPU forward without gradients on the
+flat path takes the CPU's inference form (``fopasm._infer``: about 44 operators a block, in place and
+with the residuals factored, fewer passes over the views for twice the operators), so the models'
+``flat`` forward counts that; the budget is the flat path as every other device runs it. Counts do not
+depend on the machine, only on the shapes (the blocked path's loops grow with the map).
 Writes results/<name>.{md,json}.
 """
 
@@ -161,9 +164,12 @@ def main() -> None:
           f"{h}x{w}, {args.views} views, batch {args.batch}; block in training mode (dropout 0.1); models: forward "
           f"in eval mode without gradients, forward + backward a training forward, cross-entropy + reg_loss "
           f"and its backward. `auto` is what the CPU picks at this size (blocked where an aux map holds over "
-          f"2^17 elements, 2^19 in training mode); CUDA takes the flat path at every size.\n\n"
+          f"2^19 elements in training mode or in inference, 2^17 in eval mode with gradients on); CUDA takes "
+          f"the flat path at every size. On the CPU the models' `flat` forward (no gradients) is the CPU's "
+          f"inference form (`fopasm._infer`), which trades operators for passes; `flat, CUDA steps` is the "
+          f"flat path as every other device runs it.\n\n"
           + markdown_table(["", "forward", "forward + backward", "forward vs CMNeXt", "fwd + bwd vs CMNeXt"], rows)
-          + f"\n\nBudget (issue #17, flat path): one block <= {BUDGET['block forward']} forward and "
+          + f"\n\nBudget (issue #17, the flat path as GPUs run it): one block <= {BUDGET['block forward']} forward and "
           f"<= {BUDGET['block forward + backward']} forward + backward; LFX vs CMNeXt <= x{BUDGET['model ratio']:.2f}."
           f"\n\nMachine: `{machine(1)}`\n")
     print(write_results(args.name, md, {"blocks": blocks, "models": models, "args": vars(args), "budget": BUDGET}))

@@ -83,12 +83,33 @@ def test_blocked_path_grows_with_the_map_and_the_counter_can_fail():
 
 
 def test_lfx_dispatches_at_most_a_fifth_more_than_cmnext_on_the_flat_path():
-    """Whole models at a small size (MiT-B0 has fewer operators than B2, so its ratio is the larger)."""
+    """Whole models at a small size (MiT-B0 has fewer operators than B2, so its ratio is the larger).
+
+    The flat path as GPUs run it; on the CPU a forward without gradients takes the CPU's inference form,
+    which dispatches about twice the flat path's operators a block (fewer passes over the views).
+    """
     x, target = torch.randn(1, 5, 3, 64, 64), torch.randint(0, 14, (1, 64, 64))
-    cmnext = model_counts(build("b0", 5, False), x, target, "flat")
-    lfx = model_counts(build("b0", 5, True), x, target, "flat")
+    cmnext, lfx = build("b0", 5, False), build("b0", 5, True)
+    base, gpu_steps, cpu = (model_counts(m, x, target, impl)
+                            for m, impl in ((cmnext, "flat"), (lfx, "flat-cuda"), (lfx, "flat")))
     for key in ("forward", "forward + backward"):
-        assert lfx[key] / cmnext[key] <= 1.2, (key, lfx, cmnext)
+        assert gpu_steps[key] / base[key] <= 1.2, (key, gpu_steps, base)
+    assert cpu["forward + backward"] / base["forward + backward"] <= 1.2, (cpu, base)
+    assert cpu["forward"] / base["forward"] <= 1.35, (cpu, base)
+
+
+def test_cpu_inference_form_dispatches_the_same_at_any_map_size():
+    """No pixel-block loops in the inference form either: <= 50 operators a block, whatever the map."""
+    from bench_dispatch import count_ops
+
+    block = fopasm.FoPASM(64, gamma_init=0.1).eval()
+    counts = []
+    for h, w in ((16, 20), (120, 160)):
+        center = torch.randn(1, 64, h, w)
+        aux = torch.randn(1, 4, h, w, 64).permute(0, 1, 4, 2, 3)  # NHWC views
+        with torch.no_grad(), fopasm.impl("flat"):
+            counts.append(count_ops(lambda c=center, a=aux: block(c, a)))
+    assert counts[0] == counts[1] <= 50, counts
 
 
 

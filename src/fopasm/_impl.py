@@ -15,8 +15,10 @@ differ in how they walk memory:
 factored residuals (fewer multiply-accumulates, no residual kept) beat the flat path's fewer dispatches;
 below, the flat path is faster. In training the flat path stays ahead longer, since autograd's backward of
 its few operators is cheaper than the blocked path's recomputations (``benchmarks/results/paths_cpu.md``,
-measured side by side). ``FOPASM_IMPL=auto|flat|blocked`` in the environment, or :func:`impl` in code,
-forces one.
+measured side by side). A CPU call without gradients on NHWC views (what LFX's inference runs) takes the
+flat path's inference form, :mod:`fopasm._infer`, which factors the residuals too and works in place: up
+to 2^19 elements it is faster than the blocked path. ``FOPASM_IMPL=auto|flat|blocked`` in the
+environment, or :func:`impl` in code, forces one (``flat`` includes the inference form).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ __all__ = ["get_impl", "impl"]
 IMPLS = ("auto", "flat", "blocked")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
 BLOCKED_MIN_ELEMENTS_TRAIN = 1 << 19  # the same for a block in training mode
+BLOCKED_MIN_ELEMENTS_INFER = 1 << 19  # the same for a call that takes the inference form (no grad, CPU)
 _forced: list[str] = []
 
 
@@ -65,16 +68,20 @@ def impl(name: str) -> Iterator[None]:
         _forced.pop()
 
 
-def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False) -> bool:
+def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False,
+                inference: bool = False) -> bool:
     """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked.
 
     ``training``: whether the block is in training mode. The choice follows the module's mode, not
     autograd's, so that a forward run without grad and its recomputation with grad (reentrant
     activation checkpointing) take the same path and draw the same dropout masks.
+    ``inference``: whether the call can take the flat path's inference form (:mod:`fopasm._infer`).
     """
     if compiling:
         return False
     choice = get_impl()
     if choice == "auto":
+        if inference:
+            return device_type == "cpu" and elements > BLOCKED_MIN_ELEMENTS_INFER
         return device_type == "cpu" and elements > (BLOCKED_MIN_ELEMENTS_TRAIN if training else BLOCKED_MIN_ELEMENTS)
     return choice == "blocked"

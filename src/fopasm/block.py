@@ -13,8 +13,10 @@ import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
 
+from . import _flat
 from ._flat import flat_block
 from ._impl import use_blocked
+from ._infer import infer_block, wants_infer
 from ._ops import tracing
 from ._update import InputFromOutput
 from .functional import check_views
@@ -135,8 +137,14 @@ class FoPASM(nn.Module):
         return self._forward(center, aux)
 
     def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
-        if self.marker is not None and self.subspace.lowpass <= 1 and \
-                not use_blocked(aux.device.type, aux.numel(), tracing(), self.training):
+        compiling = tracing()
+        infer = _flat.CPU_STEPS and wants_infer(self, center, aux, compiling)
+        blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
+            use_blocked(aux.device.type, aux.numel(), compiling, self.training, inference=infer)
+        if infer and not blocked:
+            new_center, new_aux, loss = infer_block(self, center, aux)  # no autograd: in place, residuals factored
+            return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
+        if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
             new_center, new_aux, loss = flat_block(self, center, aux)  # whole tensors, few operators
             return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
         if self.marker is not None and self.subspace.lowpass <= 1:

@@ -1,0 +1,162 @@
+"""The FoP-ASM block in inference on the CPU: no autograd, the residuals factored, few passes over the views.
+
+The equations of :mod:`fopasm._flat` (LFX, Sec. III-D) for a block that needs no gradients (run under
+``torch.no_grad()`` or ``torch.inference_mode()``, dropout off), on whole tensors, with what autograd
+would forbid:
+
+- the scaled view differences ``S = (X - X_c) / tau`` are formed once and the log-sum-exp chain runs
+  in place on them (shift by the channel maximum, floor at -80, ``exp``, sum), the channel mean read
+  from the same tensor: ``Phi / tau = mean_c S + max_c S + log sum_c exp(S - max_c S)``;
+- ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
+  is one GEMM and a rank-1 (or 2) update;
+- the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
+  ``X^ = X + gamma * (W_up^S (M g + beta) + b_up^S)`` with ``M = W_down^S W_up`` (``k x hidden``), one
+  GEMM of rank ``k + 1`` into the output (a row of ones carries the bias), and the regularization's
+  ``sum ||r - r^S||^2 = sum ||E g + f||^2`` comes from the ``hidden x hidden`` Gram matrix of ``g``
+  (``E = W_up - W_up^S M``, ``f = b_up - W_up^S beta - b_up^S``), as the pixel-block path computes it;
+- every GEMM writes ``R`` columns (tokens), never a few channels: the CPU's BLAS runs GEMMs with few
+  output columns 3-5x slower (see :func:`fopasm._flat._lin`).
+
+It takes views laid out as pixel tokens (NHWC, as CMNeXt's hub hands them over); the center may be
+NCHW (copied to tokens once) or NHWC. One block at the main job's four stages (MiT-B0, 64x64, batch 8)
+runs in about 25% less time than the flat path (``benchmarks/bench_paths.py``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from ._ops import _EXP_FLOOR
+
+__all__ = ["infer_block", "wants_infer"]
+
+
+def _tokens(t: Tensor) -> Tensor | None:
+    """``(..., c, h, w)`` maps whose channels are contiguous per pixel as a ``(pixels, c)`` view, else None."""
+    v = t.movedim(-3, -1)
+    return v.reshape(-1, t.shape[-3]) if v.is_contiguous() else None
+
+
+# Submodules and parameters are read from the modules' ``_modules`` and ``_parameters`` dicts: ``block.marker``
+# goes through ``nn.Module.__getattr__``, about 3 microseconds here, and a block's dozen such reads cost
+# what its smallest stages' arithmetic does.
+
+
+def _wb(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
+    """A 1x1 convolution's weight as a ``(out, in)`` matrix and its bias (None without one).
+
+    From ``_parameters``, unless a parametrization computes the weight.
+    """
+    params = conv._parameters
+    w = params.get("weight")
+    w = conv.weight if w is None else w
+    if "bias" not in params:
+        return w.flatten(1), conv.bias
+    return w.flatten(1), params["bias"]
+
+
+def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
+    """Whether this call of ``block`` can take :func:`infer_block`: CPU, no autograd, dropout off, token views.
+
+    Also the switches it covers: the marker on without its low-pass, the subspace on without its
+    residual low-pass, float32 or float64 (the block's own dtype) without autocast, and no
+    ``torch.compile`` tracing (``compiling``: the compiler fuses the flat path itself).
+    """
+    if torch.is_grad_enabled() or compiling or aux.device.type != "cpu":
+        return False
+    mk, sub = block._modules.get("marker"), block._modules["subspace"]
+    return (
+        mk is not None and mk.lowpass <= 1
+        and sub.project and sub.lowpass <= 1
+        and (not sub.training or sub._modules["drop"].p == 0)
+        and aux.dtype in (torch.float32, torch.float64)
+        and center.dtype == aux.dtype == sub._parameters["gamma"].dtype
+        and not torch.is_autocast_enabled("cpu")
+        and (aux.shape[1] == 0 or aux.movedim(-3, -1).is_contiguous())
+    )
+
+
+def _addmm(bias: Tensor | None, w: Tensor, x: Tensor) -> Tensor:
+    """``w @ x + bias[:, None]``."""
+    return torch.mm(w, x) if bias is None else torch.addmm(bias.unsqueeze(1), w, x)
+
+
+def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
+    """``w @ v + b``, either vector possibly absent (None when both are)."""
+    if v is None:
+        return b
+    return torch.mv(w, v) if b is None else torch.addmv(b, w, v)
+
+
+def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` for which :func:`wants_infer` holds.
+
+    ``reg_loss`` is None when the block has no regularization. Call it with gradients off.
+    """
+    mk, sub = block._modules["marker"], block._modules["subspace"]
+    mk_mods, sub_mods = mk._modules, sub._modules
+    b, a, c, hh, ww = aux.shape
+    n = hh * ww
+    rows1, rows = b * n, b * a * n
+    x = _tokens(aux) if a else aux.new_empty(0, c)  # (rows, c), a view
+    x1 = _tokens(center)
+    x1 = center.permute(0, 2, 3, 1).reshape(rows1, c) if x1 is None else x1  # (rows1, c), a copy if NCHW
+    tau = mk.tau
+    # S = (X - X_c) / tau in one pass, then the pools from it, the log-sum-exp chain in place
+    s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
+    pools = []
+    if mk.mean_pool:
+        pools.append(s.mean(-1, keepdim=True))
+    if mk.lse_pool:
+        m = s.amax(-1, keepdim=True)
+        s.sub_(m).clamp_min_(_EXP_FLOOR).exp_()  # exp never sees an exponent below -80: no subnormals
+        pools.append(s.sum(-1, keepdim=True).log_().add_(m))
+    if len(pools) == 2 and mk.merge == "add":
+        phi = pools[0].add_(pools[1])
+    else:
+        phi = pools[0] if len(pools) == 1 else torch.cat(pools, -1)
+    phi = phi.view(rows, phi.shape[-1])  # Phi / tau, (rows, 1 or 2)
+    # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
+    (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
+    w_z, w_x = w_down.split([w_down.shape[1] - c, c], dim=1)
+    w_phi, bias = w_z @ w_q, _affine(w_z, b_q, b_down)
+    if bias is not None and phi.shape[1] == 1:  # bias + tau w_phi Phi^T / tau in one pass, then the GEMM onto it
+        ht = torch.addcmul(bias.unsqueeze(1), w_phi, phi.t(), value=tau).addmm_(w_x, x.t())
+    else:
+        ht = _addmm(bias, w_x, x.t()).addmm_(w_phi, phi.t(), alpha=tau)
+    act = mk_mods["act"]
+    gt = F.gelu(ht, approximate=act.approximate) if type(act) is nn.GELU else act(ht)  # g^T, (hidden, rows)
+    (w_sd, b_sd), (w_su, b_su) = _wb(sub_mods["down"]), _wb(sub_mods["up"])
+    # the auxiliary views: X^ = X + gamma (W_up^S (M g + beta) + b_up^S), M = W_down^S W_up, beta = W_down^S b_up + b_down^S
+    mat, beta = w_sd @ w_up, _affine(w_sd, b_up, b_sd)  # (k, hidden), (k,)
+    gamma = float(sub._parameters["gamma"])
+    # the constant gamma (W_up^S beta + b_up^S) is added to X as the GEMM's accumulator is made
+    const = _affine(w_su, beta, b_su)
+    aux_hat = x.clone() if const is None else torch.add(x, const, alpha=gamma)
+    w_fold = None
+    if w_sd.shape[0] < w_up.shape[1]:  # rank k below the hidden width: through z^T = M g^T, (k, rows)
+        aux_hat.addmm_(torch.mm(mat, gt).t(), w_su.t(), alpha=gamma)
+    else:  # W_up^S M g directly: one GEMM fewer, no more multiply-accumulates
+        w_fold = w_su @ mat  # (c, hidden)
+        aux_hat.addmm_(gt.t(), w_fold.t(), alpha=gamma)
+    aux_hat = aux_hat.view(b, a, hh, ww, c).permute(0, 1, 4, 2, 3)
+    # the centers: r*_1 = X_1, r^S_1 = W_up^S (W_down^S X_1 + b_down^S) + b_up^S, formed (a quarter of the views)
+    r1 = _addmm(b_sd, w_sd, x1.t()).t()  # (rows1, k)
+    r1 = torch.mm(r1, w_su.t()) if b_su is None else torch.addmm(b_su, r1, w_su.t())  # (rows1, c)
+    center_hat = torch.empty_like(center)
+    torch.add(center, r1.view(b, hh, ww, c).permute(0, 3, 1, 2), alpha=gamma, out=center_hat)
+    reg = block._modules.get("reg")
+    if reg is None:
+        return center_hat, aux_hat, None
+    scale = reg.weight / ((rows1 + rows) * c)
+    e1 = r1.sub_(x1).view(-1)
+    loss = torch.dot(e1, e1).mul_(scale)
+    if rows:  # sum_t ||E g_t + f||^2 = <E^T E, G> + 2 (E^T f) . sum_t g_t + rows ||f||^2, G = g^T g
+        e = w_up - w_fold if w_fold is not None else torch.addmm(w_up, w_su, mat, alpha=-1.0)  # (c, hidden)
+        loss.add_(torch.dot((e.t() @ e).view(-1), (gt @ gt.t()).view(-1)), alpha=scale)
+        f = b_up if const is None else (-const if b_up is None else b_up - const)
+        if f is not None:
+            loss.add_(torch.dot(torch.mv(e.t(), f), gt.sum(1)), alpha=2 * scale).add_(torch.dot(f, f), alpha=rows * scale)
+    return center_hat, aux_hat, loss

@@ -1,0 +1,148 @@
+"""The CPU's inference form of the flat path (``fopasm._infer``): the same block, no autograd, factored residuals.
+
+Every check runs the real block under ``torch.no_grad()`` and compares it with the per-view equations
+(``naive_block`` of test_core) and with the same block run with gradients on (the autograd flat path).
+"""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_core import ABLATIONS, naive_block, randn, randomize
+
+import fopasm
+from fopasm import FoPASM
+from fopasm import block as block_module
+from fopasm._impl import BLOCKED_MIN_ELEMENTS_INFER, use_blocked
+from fopasm._infer import wants_infer
+
+
+@pytest.fixture
+def infer_calls(monkeypatch):
+    """How often the block took the inference form (the real function, counted on its way through)."""
+    calls = []
+    real = block_module.infer_block
+
+    def counted(*args):
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(block_module, "infer_block", counted)
+    return calls
+
+
+def nhwc(t):
+    """The same maps laid out channels-last (as CMNeXt's hub hands the views over)."""
+    return t.movedim(-3, -1).contiguous().movedim(-1, -3)
+
+
+def same_layout(t, like):
+    """Whether ``t`` has the strides of ``like`` in every dim of more than one element (empty: any)."""
+    return t.numel() == 0 or all(s == r for s, r, n in zip(t.stride(), like.stride(), t.shape) if n > 1)
+
+
+@settings(max_examples=max(100, settings.default.max_examples))
+@given(st.tuples(st.integers(1, 3), st.integers(0, 4), st.integers(1, 12), st.integers(1, 6), st.integers(1, 6)),
+       st.integers(0, 2**16), st.sampled_from(ABLATIONS), st.booleans())
+def test_inference_form_matches_the_per_view_equations(shape, seed, options, center_nhwc):
+    """float64, every ablation switch, NHWC views beside an NCHW or NHWC center: the equations' outputs and loss."""
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, dtype=torch.float64, **options), seed).eval()
+    center, aux = randn(seed, b, c, h, w), nhwc(randn(seed + 1, b, a, c, h, w))
+    center = nhwc(center) if center_nhwc else center
+    with torch.no_grad(), fopasm.impl("flat"):
+        got = block(center, aux)
+    want = naive_block(block, center, aux)
+    for g, wnt in zip(got, want):
+        torch.testing.assert_close(g, wnt)
+    assert [same_layout(*t) for t in ((got.center, center), (got.aux, aux))] == [True, True]
+
+
+@pytest.mark.parametrize("options", [{}, {"bias": False}, {"merge": "cat"}, {"lse_pool": False},
+                                     {"mean_pool": False}, {"regularization": False}])
+@pytest.mark.parametrize("c, hw, rank", [(32, 16, None), (64, 8, None), (160, 4, None), (256, 2, None), (32, 6, 4)])
+def test_inference_form_equals_the_autograd_path_in_float32(infer_calls, options, c, hw, rank):
+    """At the main job's stage shapes (batch 8, 4 views; both GEMM routes: rank below and at the hidden width)."""
+    block = randomize(FoPASM(c, rank=rank, **options), 3).eval()
+    g = torch.Generator().manual_seed(1)
+    center = torch.randn(8, c, hw, hw, generator=g) * 2
+    aux = nhwc(center.unsqueeze(1) + torch.randn(8, 4, c, hw, hw, generator=g))
+    with fopasm.impl("flat"):
+        want = block(center, aux)  # gradients on: the autograd flat path
+        assert not infer_calls
+        with torch.no_grad():
+            got = block(center, aux)
+    assert len(infer_calls) == 1
+    for x, y in zip(got, want):
+        scale = max(1.0, y.abs().max().item())
+        torch.testing.assert_close(x, y.detach(), rtol=0, atol=2e-6 * scale)
+
+
+def test_exponents_far_below_the_maximum_stay_exact(infer_calls):
+    """View differences 100x tau apart (exp underflows below the floor): the log-sum-exp equals float64's."""
+    block = randomize(FoPASM(16), 0).eval()
+    center = torch.zeros(1, 16, 3, 3)
+    aux = torch.zeros(1, 2, 16, 3, 3)
+    aux[:, :, 0] = 10.0  # one channel 10 above the rest: the others' terms are e^(-10 / 0.07) = e^-143
+    aux[:, :, 1] = -7.0
+    aux = nhwc(aux)
+    with torch.no_grad():
+        got = block(center, aux)
+        want = naive_block(block.double(), center.double(), aux.double())
+    assert infer_calls
+    for x, y in zip(got, want):
+        torch.testing.assert_close(x.double(), y, rtol=1e-5, atol=1e-5)
+
+
+def test_which_calls_take_the_inference_form():
+    block = FoPASM(8).eval()
+    center, aux = torch.randn(2, 8, 4, 4), nhwc(torch.randn(2, 3, 8, 4, 4))
+    with torch.no_grad():
+        assert wants_infer(block, center, aux, False)
+        assert not wants_infer(block, center, aux, True)  # under torch.compile: the flat path
+        assert not wants_infer(block, center, aux.contiguous(), False)  # NCHW views: the flat path
+        assert not wants_infer(block, center.double(), aux.double(), False)  # another dtype than the block's
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not wants_infer(block, center, aux, False)
+        assert not wants_infer(block.train(), center, aux, False)  # dropout on
+        assert wants_infer(FoPASM(8, drop=0.0).train(), center, aux, False)
+        for off in ({"marker": False}, {"manifold": False}, {"marker_lowpass": 3}, {"residual_lowpass": 3}):
+            assert not wants_infer(FoPASM(8, **off).eval(), center, aux, False), off
+    assert not wants_infer(block.eval(), center, aux, False)  # gradients on
+
+
+def test_auto_takes_the_inference_form_below_its_own_threshold():
+    n = BLOCKED_MIN_ELEMENTS_INFER
+    assert not use_blocked("cpu", n, False, inference=True) and use_blocked("cpu", n + 1, False, inference=True)
+    assert use_blocked("cpu", 2**18, False)  # what the same map takes with gradients on in eval mode
+    with fopasm.impl("blocked"):
+        assert use_blocked("cpu", 16, False, inference=True)
+
+
+def test_auto_runs_the_main_jobs_stage_1_in_the_inference_form_and_large_maps_blocked(infer_calls):
+    block = FoPASM(32, gamma_init=0.1).eval()
+    with torch.no_grad():
+        block(torch.randn(8, 32, 16, 16), nhwc(torch.randn(8, 4, 32, 16, 16)))  # 2^18 aux elements
+        assert len(infer_calls) == 1
+        block(torch.randn(1, 32, 64, 72), nhwc(torch.randn(1, 4, 32, 64, 72)))  # 2^19.2: blocked
+        assert len(infer_calls) == 1
+
+
+def test_inference_form_inside_lfx_equals_the_autograd_path():
+    """A whole LFX-B0 (random weights) in eval: no_grad logits equal those computed with gradients on."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    from lfx.models import build_lfx
+
+    torch.manual_seed(0)
+    model = build_lfx("seg", "b0", num_views=5, num_classes=14).eval()
+    for block in model.fopasm.values():
+        torch.nn.init.constant_(block.subspace.gamma, 0.5)
+    views = torch.randn(2, 5, 3, 64, 64)
+    with torch.no_grad():
+        got = model(views)
+    want = model(views)
+    torch.testing.assert_close(got.logits, want.logits.detach(), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got.reg_loss, want.reg_loss.detach(), rtol=1e-4, atol=1e-6)
