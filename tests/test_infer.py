@@ -18,17 +18,9 @@ from fopasm._infer import wants_infer
 
 
 @pytest.fixture
-def infer_calls(monkeypatch):
+def infer_calls(count_calls):
     """How often the block took the inference form (the real function, counted on its way through)."""
-    calls = []
-    real = block_module.infer_block
-
-    def counted(*args):
-        calls.append(1)
-        return real(*args)
-
-    monkeypatch.setattr(block_module, "infer_block", counted)
-    return calls
+    return count_calls(block_module, "infer_block")
 
 
 def nhwc(t):
@@ -73,9 +65,11 @@ def test_inference_form_equals_the_autograd_path_in_float32(infer_calls, options
         with torch.no_grad():
             got = block(center, aux)
     assert len(infer_calls) == 1
-    for x, y in zip(got, want):
+    for x, y in zip(got[:2], want[:2]):
         scale = max(1.0, y.abs().max().item())
         torch.testing.assert_close(x, y.detach(), rtol=0, atol=2e-6 * scale)
+    # the loss, a float32 sum over every element in another order (a Gram matrix of g against r - r^S)
+    torch.testing.assert_close(got[2], want[2].detach(), rtol=1e-5, atol=1e-7)
 
 
 def test_exponents_far_below_the_maximum_stay_exact(infer_calls):

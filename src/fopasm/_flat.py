@@ -45,6 +45,7 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
+from ._flat_update import SubspaceUpdate
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -200,6 +201,12 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
     return torch.addcmul(views, r, gamma)
 
 
+def _plain(*ts: Tensor) -> bool:
+    """Whether the tensors share one float32 or float64 dtype, outside autocast (what :class:`SubspaceUpdate` takes)."""
+    return ts[0].dtype in (torch.float32, torch.float64) and all(t.dtype == ts[0].dtype for t in ts) and \
+        not torch.is_autocast_enabled("cpu")
+
+
 def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
     """The centers' tokens ``x1``, then every auxiliary view's ``x``, in their form and layout.
 
@@ -232,8 +239,16 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
     z = _lin(phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype), mk.proj.weight.flatten(1), mk.proj.bias)
     h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
-    r = _lin(mk.act(h), mk.up.weight.flatten(1), mk.up.bias, cpu=cpu)  # the angular residual of every aux view
     p = sub.drop.p if sub.training else 0.0
+    g = mk.act(h)
+    if cpu and sub.project and x.dim() == 2 and _plain(g, x, x1, mk.up.weight, sub.up.weight):
+        # on the CPU, the rest as one Function (no concatenations, no mse_loss nodes)
+        scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())
+        center_hat, aux_hat, loss = SubspaceUpdate.apply(
+            center, x1, x, g, mk.up.weight.flatten(1), mk.up.bias, sub.down.weight.flatten(1), sub.down.bias,
+            sub.up.weight.flatten(1), sub.up.bias, sub.gamma, p, scale)
+        return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
+    r = _lin(g, mk.up.weight.flatten(1), mk.up.bias, cpu=cpu)  # the angular residual of every aux view
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
         return center, _to_maps(_update(x, r, sub.gamma, p, cpu), aux.shape)[0], None
     r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view, the centers first

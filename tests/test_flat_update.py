@@ -1,0 +1,105 @@
+"""The flat path's subspace, update and loss as one Function on the CPU (``fopasm._flat_update``).
+
+It serves training blocks on NHWC views (as LFX's hub hands them over); each check runs the real block
+and compares values and every gradient with the per-view equations (``naive_block`` of test_core).
+"""
+
+import copy
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_core import ABLATIONS, assert_all_close, block_grads, randn, randomize, reference_grads
+
+import fopasm
+from fopasm import FoPASM, _flat
+from fopasm._flat_update import SubspaceUpdate
+from fopasm._update import dropout_keep_mask
+
+
+@pytest.fixture
+def function_calls(count_calls):
+    """How often the block went through SubspaceUpdate (the real Function, counted on its way through)."""
+    return count_calls(_flat.SubspaceUpdate, "apply")
+
+
+def nhwc(t):
+    return t.movedim(-3, -1).contiguous().movedim(-1, -3)
+
+
+@settings(max_examples=max(100, settings.default.max_examples), deadline=None)
+@given(st.tuples(st.integers(1, 3), st.integers(0, 3), st.integers(1, 12), st.integers(1, 6), st.integers(1, 6)),
+       st.integers(0, 2**16), st.sampled_from(ABLATIONS), st.booleans(), st.booleans())
+def test_training_on_nhwc_views_matches_the_per_view_equations(shape, seed, options, center_nhwc, train):
+    """float64, dropout off, every ablation switch: outputs, loss and the gradients of inputs and parameters."""
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, drop=0.0, dtype=torch.float64, **options), seed).train(train)
+    center, aux = randn(seed, b, c, h, w), nhwc(randn(seed + 1, b, a, c, h, w))
+    center = nhwc(center) if center_nhwc else center
+    with fopasm.impl("flat"):
+        got, got_grads = block_grads(block, center, aux)
+    want, want_grads = reference_grads(block, center, aux)
+    assert_all_close(got, want)
+    assert_all_close(got_grads, want_grads)
+
+
+def token_keep_masks(seed, p, b, a, c, h, w):
+    """The keep masks the Function draws after ``torch.manual_seed(seed)``: one over every view's pixel
+    tokens ``(b*h*w + b*a*h*w, c)``, the centers' rows first; as maps ``(center, aux, rate)``."""
+    torch.manual_seed(seed)
+    keep, rate = dropout_keep_mask(torch.Size([b * h * w * (a + 1), c]), p, "cpu")
+    keep = keep.double()
+    n1 = b * h * w
+    return (keep[:n1].view(b, h, w, c).permute(0, 3, 1, 2), keep[n1:].view(b, a, h, w, c).permute(0, 1, 4, 2, 3),
+            rate)
+
+
+@pytest.mark.parametrize("options", [{}, {"bias": False}, {"regularization": False}, {"reg_weight": 0.3}])
+@pytest.mark.parametrize("shape", [(2, 3, 16, 5, 7), (8, 4, 32, 4, 4), (1, 1, 8, 3, 3)])
+@pytest.mark.parametrize("drop", [0.1, 0.5])
+def test_float32_with_dropout_matches_the_equations_with_the_same_masks(function_calls, options, shape, drop):
+    b, a, c, h, w = shape
+    block = randomize(FoPASM(c, drop=drop, **options), 2).train()
+    center = randn(3, b, c, h, w, dtype=torch.float32)
+    aux = nhwc(randn(4, b, a, c, h, w, dtype=torch.float32))
+    torch.manual_seed(5)
+    with fopasm.impl("flat"):
+        got, got_grads = block_grads(block, center, aux)
+    assert function_calls
+    keep = token_keep_masks(5, drop, b, a, c, h, w)
+    ref = copy.deepcopy(block).double()  # the same float32 values, in float64
+    want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
+    assert_all_close(got, want, scaled=1e-5)
+    assert_all_close(got_grads, want_grads, scaled=1e-4)
+
+
+def test_function_gradcheck_float64():
+    """torch.autograd.gradcheck of the Function itself, every input that takes a gradient (dropout off)."""
+    g = torch.Generator().manual_seed(0)
+
+    def t(*shape):
+        return torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
+
+    b, a, c, h, w, hid, k = 2, 2, 5, 2, 3, 3, 2
+    center = t(b, c, h, w)
+    x1 = t(b * h * w, c)
+    x, gg = t(b * a * h * w, c), t(b * a * h * w, hid)
+    args = (center, x1, x, gg, t(c, hid), t(c), t(k, c), t(k), t(c, k), t(c), t(()))
+    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, 0.7), args)
+    no_bias = (center, x1, x, gg, args[4], None, args[6], None, args[8], None, args[10])
+    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, 0.7), no_bias)
+    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, None)[:2], args)
+
+
+def test_nchw_views_and_autocast_keep_the_autograd_steps(function_calls):
+    block = FoPASM(8, gamma_init=0.1).train()
+    center, aux = torch.randn(2, 8, 4, 4), torch.randn(2, 3, 8, 4, 4)
+    with fopasm.impl("flat"):
+        block(center, aux)  # NCHW views: batched GEMMs, autograd
+        assert not function_calls
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            block(center, nhwc(aux))
+        assert not function_calls
+        block(center, nhwc(aux))
+        assert len(function_calls) == 1
