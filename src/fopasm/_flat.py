@@ -25,13 +25,15 @@ up against the blocked one is memory and arithmetic: autograd keeps the residual
 view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
 saves no copy of the input.
 
-Three steps differ on the CPU in eager mode, where x86 computes subnormal results of ``exp`` up to 70x
-slower, ``bernoulli_`` is slow and the BLAS runs GEMMs with few output columns 3-5x slower than their
-transposes: the log-sum-exp's inputs are floored 80 below the channel maximum (a term below ``e^-80``
-of the largest is below float32 resolution), dropout draws 16-bit keep masks
-(:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), and on token matrices no GEMM,
-forward or backward, has fewer than 16 output columns (:func:`_lin`). Elsewhere it is
-``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
+Some steps differ on the CPU in eager mode, where ``torch.exp`` is slow (and x86 computes its subnormal
+results up to 70x slower), ``bernoulli_`` is slow and the BLAS runs GEMMs with few output columns 3-5x
+slower than their transposes: the log-sum-exp comes from ``log_softmax`` (:func:`_marker_cpu`; in
+16-bit dtypes its inputs are floored 80 below the channel maximum, a term below ``e^-80`` of the
+largest being below float32 resolution), dropout draws 16-bit keep masks
+(:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), on token matrices no GEMM,
+forward or backward, has fewer than 16 output columns (:func:`_lin`), and in training on token
+matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`). Elsewhere it
+is ``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
 
 Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); outputs in the inputs' layouts.
 """
@@ -155,6 +157,8 @@ def _marker(mk, d: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
         d = avg_lowpass(d.transpose(-1, -2).unflatten(-1, hw), mk.lowpass).flatten(-2).transpose(-1, -2)
     if d.dtype == torch.float16 and mk.lse_pool:  # D / tau overflows float16 for |D| > 4.6e3
         d = d.float()
+    if cpu and mk.lse_pool and d.dtype in (torch.float32, torch.float64):
+        return _marker_cpu(mk, d)
     pools = [d.mean(dim=-1, keepdim=True)] if mk.mean_pool else []
     if mk.lse_pool:
         scaled = d * (1.0 / mk.tau)
@@ -167,6 +171,26 @@ def _marker(mk, d: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
             return torch.add(pools[0], lse, alpha=mk.tau)  # A + P in one step
         pools.append(lse * mk.tau)
     return pools[0] if len(pools) == 1 else torch.cat(pools, dim=-1)
+
+
+def _marker_cpu(mk, d: Tensor) -> Tensor:
+    """:func:`_marker` with its log-sum-exp from ``log_softmax`` (the CPU's, float32 or float64).
+
+    ``logsumexp_c S = mean_c S - mean_c log_softmax_c S`` for ``S = D / tau``: one fused kernel forward
+    and one backward (``exp`` as PyTorch's softmax kernels vectorize it, about twice as fast here as
+    ``torch.exp``, and slowed little where its results are subnormal), against a dozen passes of
+    ``logsumexp`` and its gradient. With channel-major ``d`` (NCHW views) it runs over that dimension.
+    """
+    dim = -1 if d.stride(-1) == 1 or not d.transpose(-1, -2).is_contiguous() else -2
+    scaled = (d if dim == -1 else d.transpose(-1, -2)) * (1.0 / mk.tau)
+    mean = scaled.mean(dim, keepdim=True)
+    ls_mean = torch.log_softmax(scaled, dim).mean(dim, keepdim=True)
+    if dim == -2:
+        mean, ls_mean = mean.transpose(-1, -2), ls_mean.transpose(-1, -2)
+    if mk.mean_pool and mk.merge == "add":  # A + P = tau (2 mean_c S - mean_c log_softmax_c S)
+        return torch.sub(mean * (2.0 * mk.tau), ls_mean, alpha=mk.tau)
+    lse = torch.sub(mean, ls_mean).mul_(mk.tau)
+    return torch.cat([mean * mk.tau, lse], dim=-1) if mk.mean_pool else lse
 
 
 class _MaskedUpdate(torch.autograd.Function):

@@ -4,9 +4,11 @@ The equations of :mod:`fopasm._flat` (LFX, Sec. III-D) for a block that needs no
 ``torch.no_grad()`` or ``torch.inference_mode()``, dropout off), on whole tensors, with what autograd
 would forbid:
 
-- the scaled view differences ``S = (X - X_c) / tau`` are formed once and the log-sum-exp chain runs
-  in place on them (shift by the channel maximum, floor at -80, ``exp``, sum), the channel mean read
-  from the same tensor: ``Phi / tau = mean_c S + max_c S + log sum_c exp(S - max_c S)``;
+- the scaled view differences ``S = (X - X_c) / tau`` are formed once, and the log-sum-exp comes from
+  ``log_softmax`` over the channels, one fused kernel (its ``exp`` is the fast vectorized one of
+  PyTorch's softmax kernels, about twice as fast here as ``torch.exp``; it needs no floor against
+  subnormals), and the channel mean: ``logsumexp_c S = mean_c S - mean_c log_softmax_c S``, so
+  ``Phi / tau = 2 mean_c S - mean_c log_softmax_c S`` (``merge="add"``);
 - ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
   is one GEMM and a rank-1 (or 2) update;
 - the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
@@ -27,8 +29,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
-
-from ._ops import _EXP_FLOOR
 
 __all__ = ["infer_block", "wants_infer"]
 
@@ -104,19 +104,16 @@ def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Ten
     x1 = _tokens(center)
     x1 = center.permute(0, 2, 3, 1).reshape(rows1, c) if x1 is None else x1  # (rows1, c), a copy if NCHW
     tau = mk.tau
-    # S = (X - X_c) / tau in one pass, then the pools from it, the log-sum-exp chain in place
+    # S = (X - X_c) / tau in one pass, then the pools from it: logsumexp_c S = mean_c S - mean_c log_softmax_c S
     s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
-    pools = []
-    if mk.mean_pool:
-        pools.append(s.mean(-1, keepdim=True))
-    if mk.lse_pool:
-        m = s.amax(-1, keepdim=True)
-        s.sub_(m).clamp_min_(_EXP_FLOOR).exp_()  # exp never sees an exponent below -80: no subnormals
-        pools.append(s.sum(-1, keepdim=True).log_().add_(m))
-    if len(pools) == 2 and mk.merge == "add":
-        phi = pools[0].add_(pools[1])
+    mean = s.mean(-1, keepdim=True)
+    if not mk.lse_pool:
+        phi = mean
+    elif mk.mean_pool and mk.merge == "add":  # A / tau + P / tau = 2 mean_c S - mean_c log_softmax_c S
+        phi = torch.log_softmax(s, -1).mean(-1, keepdim=True).mul_(-1.0).add_(mean, alpha=2.0)
     else:
-        phi = pools[0] if len(pools) == 1 else torch.cat(pools, -1)
+        lse = torch.sub(mean, torch.log_softmax(s, -1).mean(-1, keepdim=True))
+        phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
     phi = phi.view(rows, phi.shape[-1])  # Phi / tau, (rows, 1 or 2)
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
