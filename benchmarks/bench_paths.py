@@ -6,8 +6,9 @@ One block (gamma 0.1) in inference (eval, no grad) and in training (dropout 0.1)
 forward + backward, at the stage shapes of the main job (MiT-B0, 64x64 input, batch 8, 5 views: the
 views channels-last as CMNeXt's hub hands them over) and of LFX-B2 at 480x640 (batch 1), timed ``flat``
 against ``blocked`` in alternation (medians and minima of ``--repeats`` rounds, and the minor page faults
-per call). ``auto`` is the path ``fopasm._impl`` picks on the CPU (blocked above 2^17 aux elements in
-inference, above 2^19 in training); the table shows what that choice gains at each shape.
+per call). ``flat`` in inference is its CPU inference form (:mod:`fopasm._infer`). ``auto`` is the
+path ``fopasm._impl`` picks on the CPU (blocked above 2^19 aux elements in inference and in training,
+above 2^17 in an eval-mode forward with gradients); the table shows what that choice gains at each shape.
 
 glibc is kept from trimming the heap (``_common.steady_allocator``): alone in a small process a block's
 fresh temporaries fault their pages in on every call, which inside a whole model they do not
@@ -66,7 +67,8 @@ def main() -> None:
         center = torch.randn(b, c, h, w, device=device, requires_grad=True)
         aux = torch.randn(b, args.views - 1, h, w, c, device=device).permute(0, 1, 4, 2, 3).requires_grad_()
         for mode in MODES:
-            auto = "blocked" if use_blocked(device.type, aux.numel(), False, training=mode != "inference") else "flat"
+            auto = "blocked" if use_blocked(device.type, aux.numel(), False, training=mode != "inference",
+                                            inference=mode == "inference") else "flat"
             t = time_alternating({impl: runner(block, center, aux, impl, mode) for impl in ("flat", "blocked")},
                                  repeats=args.repeats, warmup=3, device=device)
             sync(device)
@@ -81,7 +83,7 @@ def main() -> None:
     md = (f"# FoP-ASM block: flat vs blocked path ({args.device})\n\n"
           f"Inference (eval, no grad) and training (dropout 0.1, grad on), {args.views} views, 1 thread, {allocator}; "
           f"medians of {args.repeats} alternating rounds after 3 warm-ups (minima beside them), minor page faults per "
-          f"call (medians). `auto` is the path `fopasm.impl('auto')` takes at that size and mode.\n\n"
+          f"call (medians). `flat` in inference is its CPU inference form. `auto` is the path `fopasm.impl('auto')` takes at that size and mode.\n\n"
           + markdown_table(["shape", "C x HxW x batch", "aux elements", "", "flat (ms)", "blocked (ms)",
                             "minima flat / blocked", "page faults flat / blocked", "flat / blocked", "auto"], rows)
           + f"\n\nMachine: `{machine(1)}`\n")
