@@ -287,7 +287,8 @@ def test_parameters_and_macs_reproduce_the_paper(path):
     from torch.utils.flop_counter import FlopCounterMode
     paper = {64: 3.52e3, 128: 11.10e3, 320: 66.06e3, 512: 167e3}
     sizes = {64: (120, 160), 128: (60, 80), 320: (30, 40), 512: (15, 20)}
-    total, macs, computed = 0, 0, 0
+    from fopasm._flat import cpu_steps
+    total, macs, computed, device_steps = 0, 0, 0, 0
     for c, expected in paper.items():
         block = FoPASM(c).eval()
         n = sum(p.numel() for p in block.parameters())
@@ -295,17 +296,23 @@ def test_parameters_and_macs_reproduce_the_paper(path):
         total += n
         h, w = sizes[c]
         macs += printed_macs(block, 4, h * w)
-        with FlopCounterMode(display=False) as counter:
-            block(torch.zeros(1, c, h, w), torch.zeros(1, 4, c, h, w))
-        computed += counter.get_total_flops() / 2
+        for steps in (True, False):
+            with cpu_steps(steps), FlopCounterMode(display=False) as counter:
+                block(torch.zeros(1, c, h, w), torch.zeros(1, 4, c, h, w))
+            if steps:
+                computed += counter.get_total_flops() / 2
+            else:
+                device_steps += counter.get_total_flops() / 2
     assert abs(total - 0.248e6) / 0.248e6 < 0.02, total
     assert abs(macs - 1.043e9) / 1.043e9 < 0.05, macs
     # The blocked path computes the same maps with fewer (W_q folded into W_down, the residuals kept
-    # factored); the flat path computes the equations as printed, in fewer operators.
+    # factored); the flat path as every device but the CPU runs it computes the equations as printed,
+    # in fewer operators; on the CPU it folds W_q (no embed_dim-wide Z over the pixels).
     if path == "blocked":
         assert computed < 0.8 * macs, (computed, macs)
     else:
-        assert computed == macs, (computed, macs)
+        assert device_steps == macs, (device_steps, macs)
+        assert 0.8 * macs < computed < macs, (computed, macs)
 
 
 @pytest.mark.parametrize("options", ABLATIONS + [dict(marker_lowpass=3), dict(residual_lowpass=3), dict(marker=False)])

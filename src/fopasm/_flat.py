@@ -225,6 +225,13 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
     return torch.addcmul(views, r, gamma)
 
 
+def _fold_bias(w_z: Tensor, b_q: Tensor | None, b_down: Tensor | None) -> Tensor | None:
+    """``W_z b_q + b_down``, either bias possibly absent (None when both are)."""
+    if b_q is None:
+        return b_down
+    return torch.mv(w_z, b_q) if b_down is None else torch.addmv(b_down, w_z, b_q)
+
+
 def _plain(*ts: Tensor) -> bool:
     """Whether the tensors share one float32 or float64 dtype, outside autocast (what :class:`SubspaceUpdate` takes)."""
     return ts[0].dtype in (torch.float32, torch.float64) and all(t.dtype == ts[0].dtype for t in ts) and \
@@ -261,8 +268,13 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     # h = W_down([W_q Phi + b_q, X]) + b_down as three GEMMs, no concatenation (the blocked path folds
     # W_q into W_down; here that would cost more operators than the embed_dim-channel Z costs arithmetic)
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
-    z = _lin(phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype), mk.proj.weight.flatten(1), mk.proj.bias)
-    h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
+    phi = phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype)
+    if cpu:  # W_q folded in: h = W_x X + (W_z W_q) Phi + (W_z b_q + b_down); no embed_dim-wide Z over the tokens
+        w_phi, bias = w_z @ mk.proj.weight.flatten(1), _fold_bias(w_z, mk.proj.bias, mk.down.bias)
+        h = _lin(x, w_x, acc=_lin(phi, w_phi.to(x.dtype), bias, cpu=cpu), cpu=cpu)
+    else:
+        z = _lin(phi, mk.proj.weight.flatten(1), mk.proj.bias)
+        h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
     p = sub.drop.p if sub.training else 0.0
     g = mk.act(h)
     if cpu and sub.project and x.dim() == 2 and _plain(g, x, x1, mk.up.weight, sub.up.weight):
