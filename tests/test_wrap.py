@@ -275,8 +275,10 @@ def test_compile_fullgraph_equals_eager() -> None:
     compiled = torch.compile(model, fullgraph=True, backend="eager")
     with torch.no_grad():
         a, b = model(x), compiled(x)
+    # traced, the blocks take the flat path as every device runs it; eager on the CPU takes the CPU's
+    # own steps (log-sum-exp from log_softmax, W_q folded): the same equations, float32 rounding apart
     for u, v in zip(a.center + a.aux + [a.reg_loss], b.center + b.aux + [b.reg_loss]):
-        torch.testing.assert_close(u, v, rtol=0, atol=0)
+        torch.testing.assert_close(u, v, rtol=1e-5, atol=1e-6)
 
 
 def test_exported_wrap_serves_other_image_sizes() -> None:

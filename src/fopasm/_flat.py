@@ -265,8 +265,8 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     xd, x1d = _dense(xv, x1v)
     d = xd - x1d if xd is xv else (xd - x1d).transpose(-1, -2)
     phi = _marker(mk, d, (hh, ww), cpu)  # (b, a, n, 1 or 2)
-    # h = W_down([W_q Phi + b_q, X]) + b_down as three GEMMs, no concatenation (the blocked path folds
-    # W_q into W_down; here that would cost more operators than the embed_dim-channel Z costs arithmetic)
+    # h = W_down([W_q Phi + b_q, X]) + b_down as three GEMMs, no concatenation; on the CPU W_q is folded
+    # into W_down, as the blocked path does (elsewhere the fold costs more operators than Z costs arithmetic)
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
     phi = phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype)
     if cpu:  # W_q folded in: h = W_x X + (W_z W_q) Phi + (W_z b_q + b_down); no embed_dim-wide Z over the tokens
