@@ -19,7 +19,7 @@ from the convolutions' 4-d weights by ``flatten`` (whose gradient is a view too)
 auxiliary views go through the subspace as one batch (centers first, so the auxiliary views and their
 gradients stay one contiguous block), and each weight enters the graph once. No pixel-block loops:
 one block at MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23
-and 71 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
+and 73 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
 at least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
 up against the blocked one is memory and arithmetic: autograd keeps the residuals ``r`` of every
 view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
@@ -28,8 +28,8 @@ saves no copy of the input.
 Some steps differ on the CPU in eager mode, where ``torch.exp`` is slow (and x86 computes its subnormal
 results up to 70x slower), ``bernoulli_`` is slow and the BLAS runs GEMMs with few output columns 3-5x
 slower than their transposes: the log-sum-exp comes from ``log_softmax`` (:func:`_marker_cpu`; in
-16-bit dtypes its inputs are floored 80 below the channel maximum, a term below ``e^-80`` of the
-largest being below float32 resolution), dropout draws 16-bit keep masks
+bfloat16 its inputs are floored 80 below the channel maximum, a term below ``e^-80`` of the largest
+being below float32 resolution), dropout draws 16-bit keep masks
 (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), on token matrices no GEMM,
 forward or backward, has fewer than 16 output columns (:func:`_lin`), and in training on token
 matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`). Elsewhere it

@@ -6,8 +6,8 @@ would forbid:
 
 - the scaled view differences ``S = (X - X_c) / tau`` are formed once, and the log-sum-exp comes from
   ``log_softmax`` over the channels, one fused kernel (its ``exp`` is the fast vectorized one of
-  PyTorch's softmax kernels, about twice as fast here as ``torch.exp``; it needs no floor against
-  subnormals), and the channel mean: ``logsumexp_c S = mean_c S - mean_c log_softmax_c S``, so
+  PyTorch's softmax kernels, about twice as fast here as ``torch.exp``, and slowed little where its
+  results are subnormal), and the channel mean: ``logsumexp_c S = mean_c S - mean_c log_softmax_c S``, so
   ``Phi / tau = 2 mean_c S - mean_c log_softmax_c S`` (``merge="add"``);
 - ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
   is one GEMM and a rank-1 (or 2) update;
