@@ -48,6 +48,7 @@ import torch
 from torch import Tensor
 
 from ._flat_update import SubspaceUpdate
+from ._infer import _affine
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -225,13 +226,6 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
     return torch.addcmul(views, r, gamma)
 
 
-def _fold_bias(w_z: Tensor, b_q: Tensor | None, b_down: Tensor | None) -> Tensor | None:
-    """``W_z b_q + b_down``, either bias possibly absent (None when both are)."""
-    if b_q is None:
-        return b_down
-    return torch.mv(w_z, b_q) if b_down is None else torch.addmv(b_down, w_z, b_q)
-
-
 def _plain(*ts: Tensor) -> bool:
     """Whether the tensors share one float32 or float64 dtype, outside autocast (what :class:`SubspaceUpdate` takes)."""
     return ts[0].dtype in (torch.float32, torch.float64) and all(t.dtype == ts[0].dtype for t in ts) and \
@@ -270,8 +264,8 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
     phi = phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype)
     if cpu:  # W_q folded in: h = W_x X + (W_z W_q) Phi + (W_z b_q + b_down); no embed_dim-wide Z over the tokens
-        w_phi, bias = w_z @ mk.proj.weight.flatten(1), _fold_bias(w_z, mk.proj.bias, mk.down.bias)
-        h = _lin(x, w_x, acc=_lin(phi, w_phi.to(x.dtype), bias, cpu=cpu), cpu=cpu)
+        w_phi, bias = w_z @ mk.proj.weight.flatten(1), _affine(w_z, mk.proj.bias, mk.down.bias)
+        h = _lin(x, w_x, acc=_lin(phi, w_phi, bias, cpu=cpu), cpu=cpu)
     else:
         z = _lin(phi, mk.proj.weight.flatten(1), mk.proj.bias)
         h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
