@@ -296,7 +296,7 @@ def test_parameters_and_macs_reproduce_the_paper(path):
         total += n
         h, w = sizes[c]
         macs += printed_macs(block, 4, h * w)
-        for steps in (True, False) if path == "flat" else (True,):  # the device steps: the flat path's
+        for steps in (True, False):
             with cpu_steps(steps), FlopCounterMode(display=False) as counter:
                 block(torch.zeros(1, c, h, w), torch.zeros(1, 4, c, h, w))
             if steps:
