@@ -1,9 +1,11 @@
 """The flat path's subspace, update and loss as one Function on the CPU (``fopasm._flat_update``).
 
 It serves training blocks on NHWC views (as LFX's hub hands them over); each check runs the real block
-and compares values and every gradient with the per-view equations (``naive_block`` of test_core).
+and compares values and every gradient with the per-view equations (``naive_block`` of test_core), in
+both of its forms: the residuals formed (``SubspaceUpdate``) and factored (``FactoredUpdate``).
 """
 
+import contextlib
 import copy
 
 import pytest
@@ -13,31 +15,63 @@ from hypothesis import strategies as st
 from test_core import ABLATIONS, assert_all_close, block_grads, randn, randomize, reference_grads
 
 import fopasm
-from fopasm import FoPASM, _flat
-from fopasm._flat_update import SubspaceUpdate
+from fopasm import FoPASM, _flat_update
+from fopasm._flat_update import FactoredUpdate, SubspaceUpdate, update_function
 from fopasm._update import dropout_keep_mask
+
+FORMS = {"formed": SubspaceUpdate, "factored": FactoredUpdate}
+
+
+class _Calls:
+    """Calls of each form, counted on their way through (the real Functions run)."""
+
+    def __init__(self, count_calls):
+        self.by_form = {name: count_calls(cls, "apply") for name, cls in FORMS.items()}
+
+    def __len__(self):
+        return sum(len(calls) for calls in self.by_form.values())
 
 
 @pytest.fixture
 def function_calls(count_calls):
-    """How often the block went through SubspaceUpdate (the real Function, counted on its way through)."""
-    return count_calls(_flat.SubspaceUpdate, "apply")
+    """How often the block went through either form of the Function."""
+    return _Calls(count_calls)
+
+
+@contextlib.contextmanager
+def form(name):
+    """Every call in the block takes the form ``name`` (the threshold moved to 0 or out of reach)."""
+    old = _flat_update.FACTORED_MIN_TOKENS_PER_CHANNEL
+    _flat_update.FACTORED_MIN_TOKENS_PER_CHANNEL = 0 if name == "factored" else 1 << 60
+    try:
+        yield
+    finally:
+        _flat_update.FACTORED_MIN_TOKENS_PER_CHANNEL = old
 
 
 def nhwc(t):
     return t.movedim(-3, -1).contiguous().movedim(-1, -3)
 
 
+def test_the_form_follows_the_tokens_per_channel():
+    """Factored from FACTORED_MIN_TOKENS_PER_CHANNEL tokens a channel: the main job's stages 1-3, not 4."""
+    assert _flat_update.FACTORED_MIN_TOKENS_PER_CHANNEL == 2
+    assert [update_function(rows, c) for rows, c in ((8192, 32), (2048, 64), (512, 160), (128, 256))] == \
+        [FactoredUpdate] * 3 + [SubspaceUpdate]
+    assert update_function(0, 8) is SubspaceUpdate  # no views: nothing to factor
+
+
+@pytest.mark.parametrize("form_name", sorted(FORMS))
 @settings(max_examples=max(100, settings.default.max_examples), deadline=None)
 @given(st.tuples(st.integers(1, 3), st.integers(0, 3), st.integers(1, 12), st.integers(1, 6), st.integers(1, 6)),
        st.integers(0, 2**16), st.sampled_from(ABLATIONS), st.booleans(), st.booleans())
-def test_training_on_nhwc_views_matches_the_per_view_equations(shape, seed, options, center_nhwc, train):
+def test_training_on_nhwc_views_matches_the_per_view_equations(form_name, shape, seed, options, center_nhwc, train):
     """float64, dropout off, every ablation switch: outputs, loss and the gradients of inputs and parameters."""
     b, a, c, h, w = shape
     block = randomize(FoPASM(c, drop=0.0, dtype=torch.float64, **options), seed).train(train)
     center, aux = randn(seed, b, c, h, w), nhwc(randn(seed + 1, b, a, c, h, w))
     center = nhwc(center) if center_nhwc else center
-    with fopasm.impl("flat"):
+    with fopasm.impl("flat"), form(form_name):
         got, got_grads = block_grads(block, center, aux)
     want, want_grads = reference_grads(block, center, aux)
     assert_all_close(got, want)
@@ -58,15 +92,17 @@ def token_keep_masks(seed, p, b, a, c, h, w):
 @pytest.mark.parametrize("options", [{}, {"bias": False}, {"regularization": False}, {"reg_weight": 0.3}])
 @pytest.mark.parametrize("shape", [(2, 3, 16, 5, 7), (8, 4, 32, 4, 4), (1, 1, 8, 3, 3)])
 @pytest.mark.parametrize("drop", [0.1, 0.5])
-def test_float32_with_dropout_matches_the_equations_with_the_same_masks(function_calls, options, shape, drop):
+@pytest.mark.parametrize("form_name", sorted(FORMS))
+def test_float32_with_dropout_matches_the_equations_with_the_same_masks(function_calls, options, shape, drop,
+                                                                         form_name):
     b, a, c, h, w = shape
     block = randomize(FoPASM(c, drop=drop, **options), 2).train()
     center = randn(3, b, c, h, w, dtype=torch.float32)
     aux = nhwc(randn(4, b, a, c, h, w, dtype=torch.float32))
     torch.manual_seed(5)
-    with fopasm.impl("flat"):
+    with fopasm.impl("flat"), form(form_name):
         got, got_grads = block_grads(block, center, aux)
-    assert function_calls
+    assert len(function_calls.by_form[form_name]) == len(function_calls) == 1
     keep = token_keep_masks(5, drop, b, a, c, h, w)
     ref = copy.deepcopy(block).double()  # the same float32 values, in float64
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
@@ -74,8 +110,9 @@ def test_float32_with_dropout_matches_the_equations_with_the_same_masks(function
     assert_all_close(got_grads, want_grads, scaled=1e-4)
 
 
-def test_function_gradcheck_float64():
-    """torch.autograd.gradcheck of the Function itself, every input that takes a gradient (dropout off)."""
+@pytest.mark.parametrize("fn", FORMS.values(), ids=FORMS.keys())
+def test_function_gradcheck_float64(fn):
+    """torch.autograd.gradcheck of each form itself, every input that takes a gradient (dropout off)."""
     g = torch.Generator().manual_seed(0)
 
     def t(*shape):
@@ -86,10 +123,12 @@ def test_function_gradcheck_float64():
     x1 = t(b * h * w, c)
     x, gg = t(b * a * h * w, c), t(b * a * h * w, hid)
     args = (center, x1, x, gg, t(c, hid), t(c), t(k, c), t(k), t(c, k), t(c), t(()))
-    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, 0.7), args)
+    assert torch.autograd.gradcheck(lambda *xs: fn.apply(*xs, 0.0, 0.7), args)
     no_bias = (center, x1, x, gg, args[4], None, args[6], None, args[8], None, args[10])
-    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, 0.7), no_bias)
-    assert torch.autograd.gradcheck(lambda *xs: SubspaceUpdate.apply(*xs, 0.0, None)[:2], args)
+    assert torch.autograd.gradcheck(lambda *xs: fn.apply(*xs, 0.0, 0.7), no_bias)
+    only_up = (center, x1, x, gg, args[4], args[5], args[6], None, args[8], None, args[10])  # b_up alone
+    assert torch.autograd.gradcheck(lambda *xs: fn.apply(*xs, 0.0, 0.7), only_up)
+    assert torch.autograd.gradcheck(lambda *xs: fn.apply(*xs, 0.0, None)[:2], args)
 
 
 def test_nchw_views_and_autocast_keep_the_autograd_steps(function_calls):

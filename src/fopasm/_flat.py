@@ -47,7 +47,7 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
-from ._flat_update import SubspaceUpdate
+from ._flat_update import update_function
 from ._infer import _affine
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
@@ -227,7 +227,7 @@ def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Ten
 
 
 def _plain(*ts: Tensor) -> bool:
-    """Whether the tensors share one float32 or float64 dtype, outside autocast (what :class:`SubspaceUpdate` takes)."""
+    """Whether the tensors share one float32 or float64 dtype, outside autocast (what :mod:`fopasm._flat_update` takes)."""
     return ts[0].dtype in (torch.float32, torch.float64) and all(t.dtype == ts[0].dtype for t in ts) and \
         not torch.is_autocast_enabled("cpu")
 
@@ -274,7 +274,7 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     if cpu and sub.project and x.dim() == 2 and _plain(g, x, x1, mk.up.weight, sub.up.weight):
         # on the CPU, the rest as one Function (no concatenations, no mse_loss nodes)
         scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())
-        center_hat, aux_hat, loss = SubspaceUpdate.apply(
+        center_hat, aux_hat, loss = update_function(x.shape[0], c).apply(
             center, x1, x, g, mk.up.weight.flatten(1), mk.up.bias, sub.down.weight.flatten(1), sub.down.bias,
             sub.up.weight.flatten(1), sub.up.bias, sub.gamma, p, scale)
         return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
