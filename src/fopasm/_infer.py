@@ -8,7 +8,7 @@ would forbid:
   ``log_softmax`` over the channels, one fused kernel (its ``exp`` is the fast vectorized one of
   PyTorch's softmax kernels, about twice as fast here as ``torch.exp``, and slowed little where its
   results are subnormal), and the channel mean: ``logsumexp_c S = mean_c S - mean_c log_softmax_c S``, so
-  ``Phi / tau = 2 mean_c S - mean_c log_softmax_c S`` (``merge="add"``);
+  ``Phi / tau = 2 mean_c S - mean_c log_softmax_c S`` (``merge="add"``), two matrix-vector products;
 - ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
   is one GEMM and a rank-1 (or 2) update;
 - the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
@@ -106,15 +106,19 @@ def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Ten
     tau = mk.tau
     # S = (X - X_c) / tau in one pass, then the pools from it: logsumexp_c S = mean_c S - mean_c log_softmax_c S
     s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
-    mean = s.mean(-1, keepdim=True)
-    if not mk.lse_pool:
-        phi = mean
-    elif mk.mean_pool and mk.merge == "add":  # A / tau + P / tau = 2 mean_c S - mean_c log_softmax_c S
-        phi = torch.log_softmax(s, -1).mean(-1, keepdim=True).mul_(-1.0).add_(mean, alpha=2.0)
+    if mk.lse_pool and mk.mean_pool and mk.merge == "add":
+        # A / tau + P / tau = 2 mean_c S - mean_c log_softmax_c S as two matrix-vector products over the
+        # tokens, which run in about 0.8-0.9x the time of two channel means and their combination
+        phi = torch.mv(s.reshape(rows, c), s.new_full((c,), 2.0 / c))  # a view where s is contiguous
+        phi = phi.addmv_(torch.log_softmax(s, -1).reshape(rows, c), s.new_full((c,), -1.0 / c)).view(rows, 1)
     else:
-        lse = torch.sub(mean, torch.log_softmax(s, -1).mean(-1, keepdim=True))
-        phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
-    phi = phi.view(rows, phi.shape[-1])  # Phi / tau, (rows, 1 or 2)
+        mean = s.mean(-1, keepdim=True)
+        if not mk.lse_pool:
+            phi = mean
+        else:
+            lse = torch.sub(mean, torch.log_softmax(s, -1).mean(-1, keepdim=True))
+            phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
+        phi = phi.view(rows, phi.shape[-1])  # Phi / tau, (rows, 1 or 2)
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
     w_z, w_x = w_down.split([w_down.shape[1] - c, c], dim=1)
