@@ -14,7 +14,7 @@ Both paths of the block are counted: ``flat`` (whole tensors, the CUDA and small
 size. On the CPU the flat path takes two steps of its own (a floored log-sum-exp and 16-bit dropout
 masks, 4 operators more a block); ``flat, CUDA steps`` counts, on the CPU, the steps every other
 device takes (``torch.logsumexp``, ``torch.native_dropout``). A CPU forward without gradients on the
-flat path takes the CPU's inference form (``fopasm._infer``: about 44 operators a block, in place and
+flat path takes the CPU's inference form (``fopasm._infer``: about 40 operators a block, in place and
 with the residuals factored, fewer passes over the views for twice the operators), so the models'
 ``flat`` forward counts that; the budget is the flat path as every other device runs it. Counts do not
 depend on the machine, only on the shapes (the blocked path's loops grow with the map).
