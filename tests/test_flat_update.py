@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from test_core import ABLATIONS, assert_all_close, block_grads, randn, randomize, reference_grads
 
 import fopasm
-from fopasm import FoPASM, _flat_update
+from fopasm import FoPASM, _flat, _flat_train, _flat_update
 from fopasm._flat_update import FactoredUpdate, SubspaceUpdate, update_function
 from fopasm._update import dropout_keep_mask
 
@@ -23,19 +23,30 @@ FORMS = {"formed": SubspaceUpdate, "factored": FactoredUpdate}
 
 
 class _Calls:
-    """Calls of each form, counted on their way through (the real Functions run)."""
+    """Calls of each form, counted as ``update_function`` hands them out (the real ones run), and of the
+    whole-block Function that runs them inside itself."""
 
-    def __init__(self, count_calls):
-        self.by_form = {name: count_calls(cls, "apply") for name, cls in FORMS.items()}
+    def __init__(self, monkeypatch, count_calls):
+        self.by_form = {name: [] for name in FORMS}
+        real = _flat_update.update_function
+
+        def counted(rows, channels):
+            fn = real(rows, channels)
+            self.by_form[next(k for k, v in FORMS.items() if v is fn)].append(1)
+            return fn
+
+        monkeypatch.setattr(_flat_update, "update_function", counted)
+        monkeypatch.setattr(_flat, "update_function", counted)
+        self.token_block = count_calls(_flat_train.TokenBlock, "apply")
 
     def __len__(self):
         return sum(len(calls) for calls in self.by_form.values())
 
 
 @pytest.fixture
-def function_calls(count_calls):
+def function_calls(monkeypatch, count_calls):
     """How often the block went through either form of the Function."""
-    return _Calls(count_calls)
+    return _Calls(monkeypatch, count_calls)
 
 
 @contextlib.contextmanager
@@ -142,3 +153,46 @@ def test_nchw_views_and_autocast_keep_the_autograd_steps(function_calls):
         assert not function_calls
         block(center, nhwc(aux))
         assert len(function_calls) == 1
+
+
+@pytest.mark.parametrize("options, whole", [({}, True), ({"bias": False}, True), ({"regularization": False}, True),
+                                            ({"act_layer": torch.nn.GELU}, True), ({"merge": "cat"}, False),
+                                            ({"mean_pool": False}, False), ({"lse_pool": False}, False),
+                                            ({"manifold": False}, False), ({"marker_lowpass": 3}, False),
+                                            ({"act_layer": torch.nn.ReLU}, False)])
+def test_the_whole_block_function_takes_the_default_marker_only(function_calls, options, whole):
+    """TokenBlock (the whole block in one node) for the marker it writes out; the other options keep the
+    marker in autograd (and still go through the update Function where the subspace projects)."""
+    block = FoPASM(8, gamma_init=0.1, **options).train()
+    center, aux = torch.randn(2, 8, 4, 4, requires_grad=True), nhwc(torch.randn(2, 3, 8, 4, 4)).requires_grad_()
+    with fopasm.impl("flat"):
+        out = block(center, aux)
+        (out.center.square().sum() + out.aux.square().sum() + out.reg_loss).backward()
+    assert len(function_calls.token_block) == int(whole)
+    with torch.autocast("cpu", dtype=torch.bfloat16), fopasm.impl("flat"):
+        block(center, aux)  # autocast: autograd's steps
+    assert len(function_calls.token_block) == int(whole)
+
+
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("reg", [True, False])
+@pytest.mark.parametrize("form_name", sorted(FORMS))
+@pytest.mark.parametrize("approximate", ["none", "tanh"])
+def test_whole_block_function_gradcheck_float64(bias, reg, form_name, approximate):
+    """torch.autograd.gradcheck of TokenBlock itself: every input, both update forms, both GELUs (dropout off)."""
+    block = randomize(FoPASM(5, embed_dim=3, hidden_dim=3, rank=2, bias=bias, regularization=reg,
+                             act_layer=lambda: torch.nn.GELU(approximate), dtype=torch.float64), 1).train()
+    mk, sub = block.marker, block.subspace
+    g = torch.Generator().manual_seed(0)
+    center = torch.randn(2, 5, 2, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    x = torch.randn(2 * 2 * 2 * 3, 5, dtype=torch.float64, generator=g, requires_grad=True)
+    params = [mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias, mk.up.weight, mk.up.bias,
+              sub.down.weight, sub.down.bias, sub.up.weight, sub.up.bias, sub.gamma]
+    scale = 0.7 if reg else None
+
+    def fn(*xs):
+        return _flat_train.TokenBlock.apply(*xs, (2, 2, 5, 2, 3), mk.tau, approximate, 0.0, scale)
+
+    with form(form_name):
+        args = (center, x, *[p.detach().clone().requires_grad_() if p is not None else None for p in params])
+        assert torch.autograd.gradcheck(lambda *xs: fn(*xs) if reg else fn(*xs)[:2], args)

@@ -32,7 +32,8 @@ bfloat16 its inputs are floored 80 below the channel maximum, a term below ``e^-
 being below float32 resolution), dropout draws 16-bit keep masks
 (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), on token matrices no GEMM,
 forward or backward, has fewer than 16 output columns (:func:`_lin`), and in training on token
-matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`). Elsewhere it
+matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`), and with the
+default marker the whole block is (:mod:`fopasm._flat_train`: one autograd node). Elsewhere it
 is ``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
 
 Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); outputs in the inputs' layouts.
@@ -47,6 +48,7 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 
+from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
 from ._infer import _affine
 from ._ops import _EXP_FLOOR, like_layout, tracing
@@ -252,6 +254,17 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
+    tokens = aux.permute(0, 1, 3, 4, 2)
+    if cpu and tokens.is_contiguous() and aux.numel() and token_block_applies(block) and \
+            _plain(aux, center, mk.down.weight, mk.up.weight, sub.down.weight, sub.up.weight):
+        # the CPU's training step on token views with the default marker: the whole block as one Function
+        p = sub.drop.p if sub.training else 0.0
+        scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())
+        center_hat, aux_hat, loss = TokenBlock.apply(
+            center, tokens.reshape(-1, c), mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias,
+            mk.up.weight, mk.up.bias, sub.down.weight, sub.down.bias, sub.up.weight, sub.up.bias, sub.gamma,
+            (b, a, c, hh, ww), mk.tau, mk.act.approximate, p, scale)
+        return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
     x, x1 = _token_views(center, aux)  # (b*a*n, c) and (b*n, c), or (b*a, n, c) and (b, n, c)
     # D = X - X_c on views in memory order, so that X_c's gradient (a sum over the views) comes back in
     # the centers' layout

@@ -40,7 +40,7 @@ from torch import Tensor
 from ._infer import _affine
 from ._update import dropout_keep_mask
 
-__all__ = ["FactoredUpdate", "SubspaceUpdate", "update_function"]
+__all__ = ["FactoredUpdate", "SubspaceUpdate", "update_backward", "update_forward", "update_function"]
 
 
 def _addmm_into(out: Tensor, bias: Tensor | None, w: Tensor, x: Tensor) -> None:
@@ -104,6 +104,37 @@ FACTORED_MIN_TOKENS_PER_CHANNEL = 2
 def update_function(rows: int, channels: int) -> type[torch.autograd.Function]:
     """:class:`FactoredUpdate` for ``rows`` auxiliary tokens of ``channels`` channels where it pays, else :class:`SubspaceUpdate`."""
     return FactoredUpdate if rows >= FACTORED_MIN_TOKENS_PER_CHANNEL * channels else SubspaceUpdate
+
+
+class _Inner:
+    """The part of autograd's ``ctx`` the two forms use, to run them inside another Function.
+
+    Its ``saved_tensors`` are to be saved by that Function (so saved-tensor hooks and version checks
+    see them) and handed back before :func:`update_backward`. Every input counts as needing its gradient.
+    """
+
+    needs_input_grad = (True,) * 13
+
+    def __init__(self, fn: type[torch.autograd.Function]) -> None:
+        self.fn = fn
+        self.saved_tensors: tuple = ()
+
+    def save_for_backward(self, *tensors) -> None:
+        self.saved_tensors = tensors
+
+
+def update_forward(center, x1, x, g, *args) -> tuple[Tensor, Tensor, Tensor | None, _Inner]:
+    """The forward of :func:`update_function`'s form, outside autograd: ``(center_hat, aux_hat, loss, inner)``.
+
+    The arguments are those of :class:`SubspaceUpdate`; ``inner.saved_tensors`` are what its backward needs.
+    """
+    inner = _Inner(update_function(x.shape[0], x.shape[1]))
+    return (*inner.fn.forward(inner, center, x1, x, g, *args), inner)
+
+
+def update_backward(inner: _Inner, g_center, g_aux, g_loss) -> tuple:
+    """The gradients of :func:`update_forward`'s tensor arguments, ``center`` to ``gamma`` (``inner`` as saved)."""
+    return inner.fn.backward(inner, g_center, g_aux, g_loss)[:11]
 
 
 class SubspaceUpdate(torch.autograd.Function):

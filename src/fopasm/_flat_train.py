@@ -1,0 +1,112 @@
+"""The whole FoP-ASM block in CPU training on token views as one ``autograd.Function``.
+
+The flat path's training step on NHWC views (as CMNeXt's hub hands them over), float32/64 outside
+autocast, with the defaults' marker (both poolings merged by addition, GELU, no low-pass): the
+marker, its GELU and :mod:`fopasm._flat_update`'s subspace, update and loss in one node. Autograd
+costs some 13-20 us a node in backward on this project's CPU, and the block would otherwise run ~20
+of them (the difference and its scale, both poolings, ``log_softmax``, the weight products, GELU, the
+GEMMs and views); here backward also writes the views' gradient once,
+``dL/dX = dL/dX^ + dL/dS / tau + dL/dh W_x`` (the poolings' part from ``log_softmax``'s backward kernel:
+``dL/dS = dL/d(Phi/tau) (1/c + softmax_c S)``, since ``Phi / tau = mean_c S + logsumexp_c S``), where
+autograd materializes each pooling's gradient and sums three.
+
+    S = (X - X_c) / tau;  Phi / tau = 2 mean_c S - mean_c log_softmax_c S
+    h = W_x X + tau (W_z W_q) (Phi / tau) + (W_z b_q + b_down);  g = GELU(h)
+
+then the update (:func:`fopasm._flat_update.update_function`'s form) from ``g``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._flat_update import update_backward, update_forward
+from ._infer import _affine
+
+__all__ = ["TokenBlock", "token_block_applies"]
+
+
+def token_block_applies(block) -> bool:
+    """Whether :class:`TokenBlock` computes this block's equations (its marker and subspace options)."""
+    mk, sub = block.marker, block.subspace
+    return (mk is not None and mk.lse_pool and mk.mean_pool and mk.merge == "add" and mk.lowpass <= 1
+            and type(mk.act) is nn.GELU and sub.project and sub.lowpass <= 1)
+
+
+class TokenBlock(torch.autograd.Function):
+    """``(center_hat, aux_hat, loss)`` of a block from the center maps and the views' pixel tokens.
+
+    ``center``: ``(b, c, h, w)``, any layout (``center_hat`` comes out in it); ``x``: ``(b*a*h*w, c)``;
+    then the block's parameters as its modules hold them (``w_down`` ``(hidden, embed + c, 1, 1)`` and so
+    on; biases or None) and ``gamma``; ``shape``: the views' ``(b, a, c, h, w)``; ``approximate``: the
+    GELU's; ``p``: the dropout rate; ``scale``: ``lambda / (S*C*H*W)`` or None (``loss`` is then None).
+    """
+
+    @staticmethod
+    def forward(ctx, center, x, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su, gamma,
+                shape, tau: float, approximate: str, p: float, scale):
+        b, a, c, hh, ww = shape
+        n = hh * ww
+        rows = b * a * n
+        x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
+        s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
+        ls = torch.log_softmax(s, -1).reshape(rows, c)
+        phi = torch.mv(s.reshape(rows, c), s.new_full((c,), 2.0 / c)).addmv_(ls, s.new_full((c,), -1.0 / c))
+        w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
+        wq = w_q.flatten(1)  # (embed, 1)
+        w_phi = torch.mv(w_z, wq[:, 0])  # (hidden,)
+        bias = _affine(w_z, b_q, b_down)
+        if bias is None:
+            ht = torch.outer(w_phi * tau, phi)
+        else:
+            ht = torch.addr(bias.unsqueeze(1).expand(-1, rows), w_phi, phi, alpha=tau)
+        ht.addmm_(w_x, x.t())  # h^T, (hidden, rows)
+        gt = torch.nn.functional.gelu(ht, approximate=approximate)
+        weights = (w_up.flatten(1), b_up, w_sd.flatten(1), b_sd, w_su.flatten(1), b_su)
+        center_hat, aux_hat, loss, inner = update_forward(center, x1, x, gt.t(), *weights, gamma, p, scale)
+        ctx.n_update = len(inner.saved_tensors)
+        ctx.save_for_backward(*inner.saved_tensors, x, ls, phi, ht, w_z, w_x, wq, w_phi, b_q)
+        inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
+        ctx.inner = inner
+        ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
+                    [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)])
+        return center_hat, aux_hat, loss
+
+    @staticmethod
+    def backward(ctx, g_center, g_aux, g_loss):
+        saved, inner = ctx.saved_tensors, ctx.inner
+        inner.saved_tensors, (x, ls, phi, ht, w_z, w_x, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
+        (b, a, c, hh, ww), tau, approximate, has_bdown, has_bias, wshapes = ctx.meta
+        n, rows = hh * ww, x.shape[0]
+        (gc, grad_x1, g_aux_out, grad_g, grad_w_up, grad_b_up, grad_w_sd, grad_b_sd, grad_w_su, grad_b_su,
+         grad_gamma) = update_backward(inner, g_center, g_aux, g_loss)
+        inner.saved_tensors = ()
+        d_ht = torch.ops.aten.gelu_backward(grad_g.t(), ht, approximate=approximate)  # dL/dh^T, (hidden, rows)
+        grad_w_x = torch.mm(d_ht, x)
+        grad_w_phi = torch.mv(d_ht, phi).mul_(tau)
+        grad_bias = d_ht.sum(1) if has_bias else None
+        d_phi = torch.mv(d_ht.t(), w_phi).mul_(tau)  # dL/d(Phi / tau), (rows,)
+        # dL/dS / tau = dL/d(Phi/tau) (1/c + softmax_c S) / tau: log_softmax's backward of -dL/d(Phi/tau) / (c tau)
+        # gives -d/(c tau) + softmax d / tau; then + 2 d / (c tau)
+        d = torch._log_softmax_backward_data(
+            (d_phi * (-1.0 / (c * tau))).unsqueeze(1).expand(rows, c), ls, -1, ls.dtype)
+        d.add_(d_phi.unsqueeze(1), alpha=2.0 / (c * tau))
+        grad_x1 = grad_x1.sub_(d.view(b, a, n, c).sum(1).view(b * n, c))  # X_c enters every view's S with -1/tau
+        grad_x = d
+        if g_aux_out is not None:
+            grad_x.add_(g_aux_out)
+        grad_x.addmm_(d_ht.t(), w_x)  # + dL/dh W_x: the views' gradient, written once
+        grad_center = grad_x1.view(b, hh, ww, c).permute(0, 3, 1, 2)
+        grad_center = grad_center if gc is None else torch.add(gc, grad_center)
+        # W_phi = W_z W_q, bias = W_z b_q + b_down
+        grad_w_z = torch.outer(grad_w_phi, wq[:, 0])
+        grad_w_q = torch.mv(w_z.t(), grad_w_phi).view(wshapes[1])
+        grad_b_q = None
+        if b_q is not None:
+            grad_w_z.addr_(grad_bias, b_q)
+            grad_b_q = torch.mv(w_z.t(), grad_bias)
+        grad_w_down = torch.cat([grad_w_z, grad_w_x], dim=1).view(wshapes[0])
+        return (grad_center, grad_x, grad_w_down, grad_bias if has_bdown else None, grad_w_q, grad_b_q,
+                grad_w_up.reshape(wshapes[2]), grad_b_up, grad_w_sd.reshape(wshapes[3]), grad_b_sd,
+                grad_w_su.reshape(wshapes[4]), grad_b_su, grad_gamma, None, None, None, None, None)
