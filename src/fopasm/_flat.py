@@ -94,8 +94,14 @@ def _token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor]:
 def _to_maps(t: Tensor, *shapes: torch.Size) -> tuple[Tensor, ...]:
     """Tokens of :func:`_token_views` (either form), stacked as in :func:`_cat_views`, as maps of ``shapes``.
 
-    Views, no copies; split in memory order, so each map's gradient comes back in its layout.
+    Views, no copies; split in memory order, so each map's gradient comes back in its layout. One map is
+    not split: a split's backward concatenates, which copies the gradient even of a single piece.
     """
+    if len(shapes) == 1:
+        s = shapes[0]
+        if t.dim() == 3:
+            return (t.transpose(-1, -2).reshape(s),)
+        return (t.view(*s[:-3], s[-2], s[-1], s[-3]).movedim(-1, -3),)
     if t.dim() == 3:  # (views, n, c) with the pixels contiguous: NCHW
         parts = t.transpose(-1, -2).split_with_sizes([math.prod(s[:-3]) for s in shapes])  # products, not quotients:
         # under symbolic shapes (torch.export, dynamic compiles) a quotient of sizes specializes them
