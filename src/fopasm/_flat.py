@@ -50,7 +50,7 @@ from torch import Tensor
 
 from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
-from ._infer import _affine
+from ._infer import _affine, _tokens
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -260,14 +260,14 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
-    tokens = aux.permute(0, 1, 3, 4, 2)
-    if cpu and tokens.is_contiguous() and aux.numel() and token_block_applies(block) and \
+    p = sub.drop.p if sub.training else 0.0
+    scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
+    tokens = _tokens(aux) if cpu and aux.numel() else None  # (b*a*n, c), a view, or None
+    if tokens is not None and token_block_applies(block) and \
             _plain(aux, center, mk.down.weight, mk.up.weight, sub.down.weight, sub.up.weight):
         # the CPU's training step on token views with the default marker: the whole block as one Function
-        p = sub.drop.p if sub.training else 0.0
-        scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())
         center_hat, aux_hat, loss = TokenBlock.apply(
-            center, tokens.reshape(-1, c), mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias,
+            center, tokens, mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias,
             mk.up.weight, mk.up.bias, sub.down.weight, sub.down.bias, sub.up.weight, sub.up.bias, sub.gamma,
             (b, a, c, hh, ww), mk.tau, mk.act.approximate, p, scale)
         return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
@@ -288,11 +288,9 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     else:
         z = _lin(phi, mk.proj.weight.flatten(1), mk.proj.bias)
         h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
-    p = sub.drop.p if sub.training else 0.0
     g = mk.act(h)
     if cpu and sub.project and x.dim() == 2 and _plain(g, x, x1, mk.up.weight, sub.up.weight):
         # on the CPU, the rest as one Function (no concatenations, no mse_loss nodes)
-        scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())
         center_hat, aux_hat, loss = update_function(x.shape[0], c).apply(
             center, x1, x, g, mk.up.weight.flatten(1), mk.up.bias, sub.down.weight.flatten(1), sub.down.bias,
             sub.up.weight.flatten(1), sub.up.bias, sub.gamma, p, scale)

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ._flat_update import update_backward, update_forward
-from ._infer import _affine
+from ._infer import _affine, merged_pools, scaled_diff
 
 __all__ = ["TokenBlock", "token_block_applies"]
 
@@ -50,9 +50,7 @@ class TokenBlock(torch.autograd.Function):
         n = hh * ww
         rows = b * a * n
         x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
-        s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
-        ls = torch.log_softmax(s, -1).reshape(rows, c)
-        phi = torch.mv(s.reshape(rows, c), s.new_full((c,), 2.0 / c)).addmv_(ls, s.new_full((c,), -1.0 / c))
+        phi, ls = merged_pools(scaled_diff(x1, x, (b, a, n, c), tau))  # Phi / tau, log_softmax_c S
         w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
         wq = w_q.flatten(1)  # (embed, 1)
         w_phi = torch.mv(w_z, wq[:, 0])  # (hidden,)

@@ -39,6 +39,7 @@ from torch import Tensor
 
 from ._infer import _affine
 from ._update import dropout_keep_mask
+from .subspace import _bias_error
 
 __all__ = ["FactoredUpdate", "SubspaceUpdate", "update_backward", "update_forward", "update_function"]
 
@@ -49,13 +50,6 @@ def _addmm_into(out: Tensor, bias: Tensor | None, w: Tensor, x: Tensor) -> None:
         torch.mm(w, x, out=out)
     else:
         torch.addmm(bias.unsqueeze(1), w, x, out=out)
-
-
-def _sub(a: Tensor | None, b: Tensor | None) -> Tensor | None:
-    """``a - b``, either possibly absent (None when both are)."""
-    if b is None:
-        return a
-    return -b if a is None else a - b
 
 
 
@@ -231,7 +225,7 @@ class FactoredUpdate(torch.autograd.Function):
                 e = torch.addmm(w_up, w_su, mat, alpha=-1.0)  # (c, hidden)
                 ete, gram = e.t() @ e, gt @ g
                 loss.add_(torch.dot(ete.view(-1), gram.view(-1)))
-                f = _sub(b_up, _affine(w_su, beta, b_su))  # (c,) or None
+                f = _bias_error(b_up, w_su, beta, b_su)  # (c,) or None
                 if f is not None:
                     gsum, etf = gt.sum(1), torch.mv(e.t(), f)
                     loss.add_(torch.dot(etf, gsum), alpha=2.0).add_(torch.dot(f, f), alpha=rows)

@@ -78,6 +78,23 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
     )
 
 
+def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: float) -> Tensor:
+    """``S = (X - X_c) / tau`` in one pass: ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens, ``shape`` ``(b, a, n, c)``."""
+    b, a, n, c = shape
+    return torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
+
+
+def merged_pools(s: Tensor) -> tuple[Tensor, Tensor]:
+    """``(Phi / tau, log_softmax_c S)`` for ``merge="add"``: ``2 mean_c S - mean_c log_softmax_c S``, ``(rows,)``.
+
+    Two matrix-vector products over the tokens, which run in about 0.8-0.9x the time of two channel
+    means and their combination; ``log_softmax_c S`` as ``(rows, c)`` (a view where ``s`` is contiguous).
+    """
+    c = s.shape[-1]
+    ls = torch.log_softmax(s, -1).reshape(-1, c)
+    return torch.mv(s.reshape(-1, c), s.new_full((c,), 2.0 / c)).addmv_(ls, s.new_full((c,), -1.0 / c)), ls
+
+
 def _addmm(bias: Tensor | None, w: Tensor, x: Tensor) -> Tensor:
     """``w @ x + bias[:, None]``."""
     return torch.mm(w, x) if bias is None else torch.addmm(bias.unsqueeze(1), w, x)
@@ -105,12 +122,9 @@ def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Ten
     x1 = center.permute(0, 2, 3, 1).reshape(rows1, c) if x1 is None else x1  # (rows1, c), a copy if NCHW
     tau = mk.tau
     # S = (X - X_c) / tau in one pass, then the pools from it: logsumexp_c S = mean_c S - mean_c log_softmax_c S
-    s = torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
-    if mk.lse_pool and mk.mean_pool and mk.merge == "add":
-        # A / tau + P / tau = 2 mean_c S - mean_c log_softmax_c S as two matrix-vector products over the
-        # tokens, which run in about 0.8-0.9x the time of two channel means and their combination
-        phi = torch.mv(s.reshape(rows, c), s.new_full((c,), 2.0 / c))  # a view where s is contiguous
-        phi = phi.addmv_(torch.log_softmax(s, -1).reshape(rows, c), s.new_full((c,), -1.0 / c)).view(rows, 1)
+    s = scaled_diff(x1, x, (b, a, n, c), tau)
+    if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # A / tau + P / tau
+        phi = merged_pools(s)[0].view(rows, 1)
     else:
         mean = s.mean(-1, keepdim=True)
         if not mk.lse_pool:
