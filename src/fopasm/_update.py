@@ -65,7 +65,7 @@ class AffineUpdate(torch.autograd.Function):
     The residual ``w @ z + bias`` is never saved: backward recomputes nothing aux-sized but
     ``mask * dL/dout``, from which one GEMM with ``[z; 1]`` gives dL/dw, dL/dbias and dL/dgamma. The
     backward, and the forward with dropout, run block by block over pixels, so the residual and
-    ``mask * dL/dout`` live in cache; the forward without dropout is one GEMM and an add.
+    ``mask * dL/dout`` live in cache; the forward without dropout is one GEMM onto ``x``.
     """
 
     @staticmethod
