@@ -124,6 +124,23 @@ def gamma_terms(block, x, y, out):
     return terms.item() / abs(block.subspace.gamma.item())
 
 
+def assert_param_grads_close(block, x, y, out, got_grads, want_grads, scaled=1e-4):
+    """The parameters' float32 gradients of :func:`block_grads` (from index 2) against ``want_grads``.
+
+    Each is a sum over every pixel: to ``scaled`` of its largest entry. gamma's sums ``g * r_drop`` over
+    every element of every view, and the terms cancel (``|sum| ~1`` from terms summing to ~1e4 in
+    magnitude), so its error is measured against the terms' magnitudes: ``sum |g * (out - in)| / |gamma|``
+    (:func:`gamma_terms`, ``out`` the reference's outputs for inputs ``x``, ``y``), 16 float32 epsilons of
+    it. Its error against the sum itself follows the BLAS's order of summation, which differs between CPUs.
+    """
+    gi = 2 + [n for n, _ in block.named_parameters()].index("subspace.gamma")
+    others = [i for i in range(2, len(got_grads)) if i != gi]
+    assert_all_close([got_grads[i] for i in others], [want_grads[i] for i in others], scaled=scaled)
+    terms = gamma_terms(block, x, y, out)
+    err = abs(got_grads[gi].item() - want_grads[gi].item())
+    assert err <= 16 * torch.finfo(torch.float32).eps * max(terms, 1.0), (err, terms)
+
+
 def block_grads(block, center, aux):
     params = list(block.parameters())
     center, aux = center.clone().requires_grad_(), aux.clone().requires_grad_()
@@ -201,16 +218,7 @@ def test_float32_matches_reference_with_dropout(path, b, a, c, hw, seed, drop):
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
     assert_all_close(got, want, scaled=1e-5)
     assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
-    gi = 2 + [n for n, _ in block.named_parameters()].index("subspace.gamma")
-    others = [i for i in range(2, len(got_grads)) if i != gi]
-    # parameter gradients: sums over every pixel
-    assert_all_close([got_grads[i] for i in others], [want_grads[i] for i in others], scaled=1e-4)
-    # gamma's gradient sums g * r_drop over every element of every view, and the terms cancel (|sum| ~1
-    # from terms summing to ~1e4 in magnitude), so its error is measured against the terms' magnitudes:
-    # sum |g * r_drop| = sum |g * (out - in)| / |gamma|, from the reference, and 16 float32 epsilons of it.
-    terms = gamma_terms(block, center, aux, want)
-    err = abs(got_grads[gi].item() - want_grads[gi].item())
-    assert err <= 16 * torch.finfo(torch.float32).eps * max(terms, 1.0), (err, terms)
+    assert_param_grads_close(block, center, aux, want, got_grads, want_grads)
 
 
 def test_dropout_drops_the_residual_at_rate_p():

@@ -13,7 +13,14 @@ from contextlib import nullcontext
 import pytest
 import torch
 from test_compile_lfx import assert_grads_close, assert_logits_close, inputs, lfx_b0, train_grads
-from test_core import assert_all_close, block_grads, naive_block, randomize, reference_grads
+from test_core import (
+    assert_all_close,
+    assert_param_grads_close,
+    block_grads,
+    naive_block,
+    randomize,
+    reference_grads,
+)
 
 import fopasm
 import fopasm._ops
@@ -76,7 +83,7 @@ def test_block_equals_per_view_reference_in_fp32(shape):
     got, got_grads = block_grads(on_device(block), center, aux)
     assert_all_close(got, want, scaled=1e-5)
     assert_all_close(cpu(got_grads[:2]), want_grads[:2], scaled=1e-5)
-    assert_all_close(cpu(got_grads[2:]), want_grads[2:], scaled=1e-4)  # parameter gradients: sums over pixels
+    assert_param_grads_close(block, center, aux, want, cpu(got_grads), want_grads)  # sums over pixels
 
 
 # Tolerances against the fp32 block, relative to each tensor's largest entry. Autocast rounds the GEMMs'
@@ -135,7 +142,8 @@ def test_compiled_block_equals_eager():
     want, want_grads = block_grads(eager, center, aux)
     got, got_grads = block_grads(compiled, center, aux)
     assert_all_close(got, want, scaled=1e-5)
-    assert_all_close(cpu(got_grads), cpu(want_grads), scaled=1e-4)
+    assert_all_close(cpu(got_grads[:2]), cpu(want_grads[:2]), scaled=1e-4)
+    assert_param_grads_close(block, center, aux, cpu(want), cpu(got_grads), cpu(want_grads))
     ref = naive_block(block.double(), center.double(), aux.double())  # and the equations (float64: its
     assert_all_close(got, ref, scaled=1e-5)                            # unshifted exp overflows float32)
 

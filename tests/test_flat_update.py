@@ -12,7 +12,15 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_core import ABLATIONS, assert_all_close, block_grads, randn, randomize, reference_grads
+from test_core import (
+    ABLATIONS,
+    assert_all_close,
+    assert_param_grads_close,
+    block_grads,
+    randn,
+    randomize,
+    reference_grads,
+)
 
 import fopasm
 from fopasm import FoPASM, _flat, _flat_train, _flat_update
@@ -118,7 +126,8 @@ def test_float32_with_dropout_matches_the_equations_with_the_same_masks(function
     ref = copy.deepcopy(block).double()  # the same float32 values, in float64
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
     assert_all_close(got, want, scaled=1e-5)
-    assert_all_close(got_grads, want_grads, scaled=1e-4)
+    assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-4)
+    assert_param_grads_close(block, center, aux, want, got_grads, want_grads)
 
 
 @pytest.mark.parametrize("fn", FORMS.values(), ids=FORMS.keys())
