@@ -211,8 +211,10 @@ def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
 
 def _bias_error(up_bias: Tensor | None, w_u: Tensor, z0: Tensor | None, b_u: Tensor | None) -> Tensor | None:
     """The constant part of ``r_s - r^S_s``: ``up_bias - W_up^S z0 - b_up^S``."""
-    parts = [t for t in (up_bias, None if z0 is None else -(w_u @ z0), None if b_u is None else -b_u) if t is not None]
-    return None if not parts else sum(parts[1:], parts[0])
+    proj = _affine(w_u, z0, b_u)  # W_up^S z0 + b_up^S: three operators at most, not five
+    if proj is None:
+        return up_bias
+    return -proj if up_bias is None else up_bias - proj
 
 
 def _loss_dtype(t: Tensor) -> torch.dtype:
