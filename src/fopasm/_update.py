@@ -77,12 +77,11 @@ class AffineUpdate(torch.autograd.Function):
         keep, rate = dropout_keep_mask(x.shape, p, x.device, cl) if p > 0 else (None, 1.0)
         w1c = (w1 * (gamma / rate)).to(z1.dtype)
 
-        if keep is None and z1.dtype == x.dtype and not _autocast(x.device.type):
-            # one GEMM onto x, in the layout of x (small-k GEMMs per pixel block cost more than they save);
-            # a GEMM and a separate add took 1.2-1.4x as long at LFX-B2's 480x640 stages
-            out = proj(w1c, z1, out=x, cl=cl)
-        elif keep is None:  # under autocast: a 16-bit GEMM, then added to x in x's dtype
-            out = x + proj(w1c, z1, cl=cl)
+        if keep is None:  # in the layout of x (small-k GEMMs per pixel block cost more than they save)
+            if z1.dtype == x.dtype and not _autocast(x.device.type):  # one GEMM onto x: a GEMM and a separate
+                out = proj(w1c, z1, out=x, cl=cl)  # add took 1.2-1.4x as long at LFX-B2's 480x640 stages
+            else:  # a 16-bit GEMM (autocast), then added to x in x's dtype
+                out = x + proj(w1c, z1, cl=cl)
         else:  # block by block, each written straight into the result: one pass over it
             out = torch.empty_like(x)
             for b in _pixel_blocks(x.shape[-1], x[..., :1].numel()):

@@ -211,10 +211,10 @@ def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
 
 def _bias_error(up_bias: Tensor | None, w_u: Tensor, z0: Tensor | None, b_u: Tensor | None) -> Tensor | None:
     """The constant part of ``r_s - r^S_s``: ``up_bias - W_up^S z0 - b_up^S``."""
-    proj = _affine(w_u, z0, b_u)  # W_up^S z0 + b_up^S: three operators at most, not five
-    if proj is None:
+    fitted = _affine(w_u, z0, b_u)  # W_up^S z0 + b_up^S, or None
+    if fitted is None:
         return up_bias
-    return -proj if up_bias is None else up_bias - proj
+    return -fitted if up_bias is None else up_bias - fitted
 
 
 def _loss_dtype(t: Tensor) -> torch.dtype:
