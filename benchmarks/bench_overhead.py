@@ -2,10 +2,11 @@
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
         [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--block-share]
-        [--steady-allocator] [--name overhead]
+        [--steady-allocator] [--need-loss] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
-no grad), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
+no grad, ``need_loss=False``: inference, which reads no regularization loss; ``--need-loss`` times the
+forward that computes it), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
 models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits both alike; medians of
 ``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
 warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
@@ -133,7 +134,7 @@ def peak_memory_child(args) -> None:
     else:
         def run():
             with torch.no_grad():
-                model.eval()(x)
+                model.eval()(x, need_loss=args.need_loss)
     run()  # warm-up: one-time allocations (optimizer state, kernels' workspaces) are not the step's peak
     print(json.dumps({"peak": peak_memory_of(run, device)}))
 
@@ -141,7 +142,7 @@ def peak_memory_child(args) -> None:
 def peak_memory(name: str, mode: str, args) -> int:
     cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant, "--batch", str(args.batch),
            "--views", str(args.views), "--size", *map(str, args.size), "--threads", str(args.threads),
-           "--device", args.device]
+           "--device", args.device, *(["--need-loss"] if args.need_loss else [])]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **MEMORY_ENV}).stdout
     return json.loads(out.strip().splitlines()[-1])["peak"]
 
@@ -164,6 +165,8 @@ def main() -> None:
                         help="also time LFX's FoP-ASM blocks inside its timed forwards (forward hooks)")
     parser.add_argument("--steady-allocator", action="store_true",
                         help="keep glibc from trimming the heap in the timed runs (no page faults once warm)")
+    parser.add_argument("--need-loss", action="store_true",
+                        help="time the forward with need_loss=True (LFX also computes its regularization loss)")
     parser.add_argument("--compile", action="store_true",
                         help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -192,7 +195,7 @@ def main() -> None:
     def forward(model):
         def run():
             with torch.no_grad():
-                model.eval()(x)
+                model.eval()(x, need_loss=args.need_loss)
         return run
 
     fwd = None
@@ -273,6 +276,7 @@ def main() -> None:
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
           f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch {args.batch}, device {args.device}, "
           f"{args.threads} thread(s){', both models under torch.compile (inductor)' if args.compile else ''}; "
+          f"forward with need_loss={args.need_loss}; "
           f"latencies are medians of {args.repeats} alternating runs after {args.warmup} warm-up run(s); the "
           f"per-round ratios pair each LFX run with the CMNeXt run beside it.\n\n"
           + markdown_table(["", f"CMNeXt-{args.variant.upper()}", f"LFX-{args.variant.upper()}", "LFX vs CMNeXt"], rows)

@@ -164,7 +164,7 @@ def predict(model: nn.Module, spec: Spec, views: Tensor, device: torch.device) -
     if spec.size is not None and spec.size != hw:
         x = resize_views(x, spec.size)
     x = normalize_views(x, spec.aux_norm, spec.mean, spec.std)  # as the checkpoint's loaders did
-    logits = model(x[None].to(device)).logits.float()
+    logits = model(x[None].to(device), need_loss=False).logits.float()
     if spec.task == "sod":
         return prepare_sod_prediction(logits, hw, as_uint8=True).cpu().numpy()
     return logits[0].argmax(0).to(torch.uint8).cpu().numpy()

@@ -129,7 +129,7 @@ class SODTask(engine.Task):
         metrics, baseline = SODMetrics(), SODMetrics()
         for batch in loader:
             with runtime.autocast():
-                logits = model(batch["views"].to(runtime.device)).logits
+                logits = model(batch["views"].to(runtime.device), need_loss=False).logits
             for logit, gt in zip(logits.float(), batch["mask_native"]):
                 # uint8 like a saved saliency PNG, which is what the reference (pysodmetrics) scores
                 metrics.update(prepare_sod_prediction(logit, tuple(gt.shape), as_uint8=True).cpu(), gt)

@@ -128,7 +128,7 @@ class SegTask(engine.Task):
         for batch in loader:
             views = batch["views"].to(runtime.device)
             with runtime.autocast():
-                logits = model(views).logits
+                logits = model(views, need_loss=False).logits
             metrics.update(logits.float(), batch["label"].to(runtime.device))
             if self.chance is None:
                 valid = batch["label"][batch["label"] != IGNORE_INDEX]

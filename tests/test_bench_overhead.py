@@ -31,10 +31,12 @@ def test_forward_only_run_has_no_training_rows(tmp_path):
     md, data = _run(tmp_path, "--no-train")
     assert data["train"] is None and "training step" not in md and "forward (ms)" in md
     assert set(data["ratios"]) == {"forward"}
+    assert "forward with need_loss=False" in md  # inference: the default
 
 
 def test_block_share_times_the_blocks_inside_lfx_forward(tmp_path):
-    md, data = _run(tmp_path, "--no-train", "--block-share")
+    md, data = _run(tmp_path, "--no-train", "--block-share", "--need-loss")
+    assert "forward with need_loss=True" in md
     blocks, lfx, cmnext = data["forward"]["lfx"]["blocks"], data["forward"]["lfx"]["all"], data["forward"]["cmnext"]["all"]
     assert len(blocks) == len(lfx) == 6  # one per timed forward, the warm-up's dropped
     assert all(0 < b < t for b, t in zip(blocks, lfx))  # the blocks ran, inside the forward they were timed in

@@ -128,7 +128,7 @@ class Task:
         model.eval()
         device = next(model.parameters()).device
         samples = [dataset[i] for i in range(min(self.num_figures, len(dataset)))]
-        preds = [self.figure_prediction(model(s["views"][None].to(device)).logits[0]) for s in samples]
+        preds = [self.figure_prediction(model(s["views"][None].to(device), need_loss=False).logits[0]) for s in samples]
         targets = [s[self.target_key].numpy() for s in samples]
         aux, view_name = figure_view(dataset)
         paths = [save_prediction_figure(

@@ -43,7 +43,7 @@ class LFXOutput(NamedTuple):
     """What :meth:`LFX.forward` returns."""
 
     logits: Tensor  #: (b, num_classes, H, W) for "seg", (b, 1, H, W) for "sod", at the input size
-    reg_loss: Tensor  #: 0-dim float32, the FoP-ASM subspace losses summed over stages (0 without FoP-ASM)
+    reg_loss: Tensor | None  #: 0-dim float32, the FoP-ASM subspace losses summed over stages (0 without FoP-ASM; None for need_loss=False)
 
 
 def _stage_sizes(size: int) -> list[int]:
@@ -230,15 +230,17 @@ class LFX(nn.Module):
             weighted = weighted.contiguous().reshape(b, a, h, w, c).permute(0, 1, 4, 2, 3)
         return weighted + fused.unsqueeze(1)
 
-    def forward(self, views: Tensor) -> LFXOutput:
+    def forward(self, views: Tensor, *, need_loss: bool = True) -> LFXOutput:
         """Logits at the input size and the FoP-ASM regularization loss.
 
         Args:
             views: ``(b, S, 3, H, W)``, view 0 the center; ``1 <= S - 1 <= num_views - 1``
                 (any ``S >= 1`` for ``center_only``). H and W need not be multiples of 32.
+            need_loss: False for inference: ``reg_loss`` is None and the blocks skip computing it
+                (the logits are the same).
 
         Returns:
-            :class:`LFXOutput`: ``logits (b, num_classes, H, W)`` and ``reg_loss`` (0-dim).
+            :class:`LFXOutput`: ``logits (b, num_classes, H, W)`` and ``reg_loss`` (0-dim, or None).
 
         Raises:
             FoPASMError: wrong rank, channel count, number of views or a too small input.
@@ -246,7 +248,7 @@ class LFX(nn.Module):
         """
         self._check_views(views)
         out_size = views.shape[-2:]
-        reg_loss = views.new_zeros((), dtype=torch.float32)
+        reg_loss = views.new_zeros((), dtype=torch.float32) if need_loss else None
         x_cam, aux = views[:, 0], views[:, 1:]
         features = []
         for k in range(4):
@@ -260,8 +262,9 @@ class LFX(nn.Module):
             if block is not None:
                 if self._markers is not None and block.marker is not None:
                     self._markers[k] = block.marker.angular_marker(center, aux_k)
-                center, aux_k, stage_loss = block(center, aux_k)
-                reg_loss = reg_loss + stage_loss
+                center, aux_k, stage_loss = block(center, aux_k, need_loss=need_loss)
+                if need_loss:
+                    reg_loss = reg_loss + stage_loss
             if self.hub is not None:
                 weighted, fused = self.hub[k](aux_k)
             else:

@@ -251,17 +251,19 @@ def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
     return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
 
 
-def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
     """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` with its marker on, on whole tensors.
 
-    ``reg_loss`` is None when the block has no regularization.
+    ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
+    computed).
     """
     mk, sub = block.marker, block.subspace
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
     p = sub.drop.p if sub.training else 0.0
-    scale = None if block.reg is None else block.reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
+    reg = block.reg if need_loss else None
+    scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
     tokens = _tokens(aux) if cpu and aux.numel() else None  # (b*a*n, c), a view, or None
     if tokens is not None and token_block_applies(block) and \
             _plain(aux, center, mk.down.weight, mk.up.weight, sub.down.weight, sub.up.weight):
@@ -306,11 +308,11 @@ def flat_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tens
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
     # on the same strides as without the block.
     center_hat = like_layout(center_hat.flatten(-2), center.flatten(-2)).reshape(center.shape)
-    if block.reg is None:
+    if reg is None:
         return center_hat, aux_hat, None
     # ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast)
     r_star, r_proj = _dense(r_star, r_proj)
     if r_star.dtype in (torch.float16, torch.bfloat16):
         r_star, r_proj = r_star.float(), r_proj.float()
     loss = torch.nn.functional.mse_loss(r_star, r_proj)
-    return center_hat, aux_hat, loss if block.reg.weight == 1.0 else loss * block.reg.weight
+    return center_hat, aux_hat, loss if reg.weight == 1.0 else loss * reg.weight

@@ -107,10 +107,11 @@ def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
     return torch.mv(w, v) if b is None else torch.addmv(b, w, v)
 
 
-def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
     """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` for which :func:`wants_infer` holds.
 
-    ``reg_loss`` is None when the block has no regularization. Call it with gradients off.
+    ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
+    computed). Call it with gradients off.
     """
     mk, sub = block._modules["marker"], block._modules["subspace"]
     mk_mods, sub_mods = mk._modules, sub._modules
@@ -163,7 +164,7 @@ def infer_block(block, center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Ten
     center_hat = torch.empty_like(center)
     torch.add(center, r1.view(b, hh, ww, c).permute(0, 3, 1, 2), alpha=gamma, out=center_hat)
     reg = block._modules.get("reg")
-    if reg is None:
+    if reg is None or not need_loss:
         return center_hat, aux_hat, None
     scale = reg.weight / ((rows1 + rows) * c)
     e1 = r1.sub_(x1).view(-1)

@@ -31,7 +31,7 @@ class FoPASMOutput(NamedTuple):
 
     center: Tensor  #: (b, c, h, w)
     aux: Tensor  #: (b, a, c, h, w)
-    reg_loss: Tensor  #: 0-dim, lambda * L_reg of this stage (0 when regularization is off)
+    reg_loss: Tensor | None  #: 0-dim, lambda * L_reg of this stage (0 when regularization is off; None for ``need_loss=False``)
 
 
 class FoPASM(nn.Module):
@@ -71,6 +71,10 @@ class FoPASM(nn.Module):
     Shapes:
         center ``(b, c, h, w)`` and aux ``(b, a, c, h, w)``, ``a >= 0`` (``aux=None`` means ``a = 0``),
         to a :class:`FoPASMOutput` of the same shapes.
+
+    ``forward(center, aux, need_loss=False)`` returns ``reg_loss=None`` and, where it can, does not
+    compute the loss (as ``nn.MultiheadAttention``'s ``need_weights``): for inference, where nothing
+    reads it. The views are the same either way.
 
     Example:
         >>> block = FoPASM(64)
@@ -127,26 +131,28 @@ class FoPASM(nn.Module):
         """The learnable residual scale gamma of the block."""
         return self.subspace.gamma
 
-    def forward(self, center: Tensor, aux: Tensor | None = None) -> FoPASMOutput:
+    def forward(self, center: Tensor, aux: Tensor | None = None, *, need_loss: bool = True) -> FoPASMOutput:
         if aux is None:
             aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
         check_views(center, aux, self.channels)
         if self.checkpoint and torch.is_grad_enabled():
             # Keep only the inputs for backward and recompute the rest (dropout draws included).
-            return FoPASMOutput(*torch.utils.checkpoint.checkpoint(self._forward, center, aux, use_reentrant=False))
-        return self._forward(center, aux)
+            out = torch.utils.checkpoint.checkpoint(self._forward, center, aux, need_loss, use_reentrant=False)
+            return FoPASMOutput(*out)
+        return self._forward(center, aux, need_loss)
 
-    def _forward(self, center: Tensor, aux: Tensor) -> FoPASMOutput:
+    def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True) -> FoPASMOutput:
         compiling = tracing()
         infer = _flat.CPU_STEPS and wants_infer(self, center, aux, compiling)
         blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
             use_blocked(aux.device.type, aux.numel(), compiling, self.training, inference=infer)
         if infer and not blocked:
-            new_center, new_aux, loss = infer_block(self, center, aux)  # no autograd: in place, residuals factored
-            return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
+            # no autograd: in place, residuals factored
+            new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss)
+            return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
-            new_center, new_aux, loss = flat_block(self, center, aux)  # whole tensors, few operators
-            return FoPASMOutput(new_center, new_aux, self._zero_loss(center) if loss is None else loss)
+            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss)  # whole tensors, few operators
+            return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
             # In eager training the marker keeps no copy of aux: its backward rebuilds it from new_aux,
@@ -157,14 +163,21 @@ class FoPASM(nn.Module):
             hidden = mk.hidden(center, aux, activate=False, link=link)
             new_center, new_aux, sse = self.subspace.forward_factored(
                 center, aux, hidden, mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act, link=link)
-            if self.reg is None or sse is None:
-                return FoPASMOutput(new_center, new_aux, self._zero_loss(center))
+            if self.reg is None or sse is None or not need_loss:  # (the pixel blocks compute sse anyway)
+                return FoPASMOutput(new_center, new_aux, self._loss(center, None, need_loss))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))
         residuals = aux if self.marker is None else self.marker(center, aux)
         out = self.subspace(center, aux, residuals)
-        if self.reg is None:
-            return FoPASMOutput(out.center, out.aux, self._zero_loss(center))
+        if self.reg is None or not need_loss:
+            return FoPASMOutput(out.center, out.aux, self._loss(center, None, need_loss))
         return FoPASMOutput(out.center, out.aux, self.reg(out.r_star, out.r_proj))
+
+    @classmethod
+    def _loss(cls, center: Tensor, loss: Tensor | None, need_loss: bool) -> Tensor | None:
+        """The loss a path returned: None if not needed, else zero where the path had none."""
+        if not need_loss:
+            return None
+        return cls._zero_loss(center) if loss is None else loss
 
     @staticmethod
     def _zero_loss(center: Tensor) -> Tensor:

@@ -47,7 +47,7 @@ class WrapOutput(NamedTuple):
 
     center: list[Tensor]  #: four (b, c_k, h_k, w_k) maps at strides 4, 8, 16, 32: the fused center
     aux: list[Tensor]  #: four (b, s-1, c_k, h_k, w_k) maps: the modulated auxiliary views
-    reg_loss: Tensor  #: 0-dim, the stages' lambda * L_reg summed
+    reg_loss: Tensor | None  #: 0-dim, the stages' lambda * L_reg summed (None for ``need_loss=False``)
 
 
 @dataclass
@@ -57,6 +57,7 @@ class _Run:
     b: int
     s: int
     size: tuple[int, int]
+    need_loss: bool = True
     aux_in: Tensor | None = None  # downsample path: ((b a), c, h, w) auxiliary input of the next chain
     chain_args: dict[int, tuple[tuple, dict]] = field(default_factory=dict)  # center's extra args per chain module
     center: list[Tensor] = field(default_factory=list)
@@ -141,11 +142,12 @@ class LightFieldBackbone(nn.Module):
                               f"(stride {need})")
         return views
 
-    def forward(self, views: Tensor | Sequence[Tensor]) -> WrapOutput:
+    def forward(self, views: Tensor | Sequence[Tensor], *, need_loss: bool = True) -> WrapOutput:
         """Run the views through the backbone with the adapters.
 
         Args:
             views: ``(b, s, c, h, w)`` or a list of ``s`` tensors ``(b, c, h, w)``; view 0 is the center.
+            need_loss: False for inference: ``reg_loss`` is None and the blocks skip computing it.
 
         Returns:
             :class:`WrapOutput` with ``.center`` (four NCHW maps), ``.aux`` and ``.reg_loss``.
@@ -158,7 +160,7 @@ class LightFieldBackbone(nn.Module):
             raise FoPASMError("this wrapper was unwrapped; wrap the backbone again with fopasm.wrap")
         views = self._check_views(views)
         b, s = views.shape[:2]
-        run = _Run(b, s, (views.shape[-2], views.shape[-1]))
+        run = _Run(b, s, (views.shape[-2], views.shape[-1]), need_loss)
         self._runs.append(run)
         try:
             if self.aux_path == "shared":
@@ -171,7 +173,10 @@ class LightFieldBackbone(nn.Module):
         if len(run.center) != len(self.stages):
             raise FoPASMError(f"only {len(run.center)} of the stages {[st.name for st in self.stages]} ran in the "
                               "backbone's forward; pass stages= with modules its forward calls")
-        reg = torch.stack(run.reg).sum() if run.reg else views.new_zeros((), dtype=torch.float32)
+        if not need_loss:
+            reg = None
+        else:
+            reg = torch.stack(run.reg).sum() if run.reg else views.new_zeros((), dtype=torch.float32)
         return WrapOutput(run.center, run.aux, reg)
 
     def _chain_args_hook(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
@@ -197,9 +202,10 @@ class LightFieldBackbone(nn.Module):
         else:
             center, aux = x, self._run_chain(k, run)
         if str(k) in self.adapters.blocks:
-            out = self.adapters.blocks[str(k)](center, aux)
+            out = self.adapters.blocks[str(k)](center, aux, need_loss=run.need_loss)
             center, aux = out.center, out.aux
-            run.reg.append(out.reg_loss)
+            if run.need_loss:
+                run.reg.append(out.reg_loss)
         if hasattr(self.adapters, "fusion"):
             center = self.adapters.fusion[k](center, aux)
         run.center.append(center)
