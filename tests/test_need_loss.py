@@ -14,7 +14,7 @@ from test_core import ABLATIONS, randn, randomize
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import fopasm
-from fopasm import FoPASM
+from fopasm import FoPASM, ManifoldSubspace
 from fopasm import block as block_module
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
@@ -69,10 +69,12 @@ def test_views_and_gradients_are_those_with_the_loss(options, impl, training, gr
             torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("impl, grad, path", [("auto", False, "infer_block"), ("flat", True, "flat_block")])
+@pytest.mark.parametrize("impl, grad, path", [("auto", False, "infer_block"), ("flat", True, "flat_block"),
+                                               ("blocked", False, "forward_factored"),
+                                               ("blocked", True, "forward_factored")])
 def test_the_loss_is_not_computed(count_calls, impl, grad, path):
-    """The inference form and the flat path run fewer operators without the loss (taking the path counted)."""
-    calls = count_calls(block_module, path)
+    """Every path runs fewer operators without the loss (taking the path counted)."""
+    calls = count_calls(ManifoldSubspace, path) if path == "forward_factored" else count_calls(block_module, path)
     block = randomize(FoPASM(32), 0).train(grad)
     center = randn(0, 2, 32, 8, 8, dtype=torch.float32)
     aux = randn(1, 2, 4, 8, 8, 32, dtype=torch.float32).movedim(-1, -3)  # token views, as LFX's hub hands them

@@ -162,8 +162,9 @@ class FoPASM(nn.Module):
             link = InputFromOutput() if linked else None
             hidden = mk.hidden(center, aux, activate=False, link=link)
             new_center, new_aux, sse = self.subspace.forward_factored(
-                center, aux, hidden, mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act, link=link)
-            if self.reg is None or sse is None or not need_loss:  # (the pixel blocks compute sse anyway)
+                center, aux, hidden, mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act, link=link,
+                sse=need_loss and self.reg is not None)
+            if self.reg is None or sse is None or not need_loss:
                 return FoPASMOutput(new_center, new_aux, self._loss(center, None, need_loss))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))
         residuals = aux if self.marker is None else self.marker(center, aux)

@@ -117,7 +117,7 @@ class ManifoldSubspace(nn.Module):
 
     def forward_factored(
         self, center: Tensor, aux: Tensor, hidden: Tensor, up_weight: Tensor, up_bias: Tensor | None,
-        act: Callable[[Tensor], Tensor] | None = None, link: InputFromOutput | None = None,
+        act: Callable[[Tensor], Tensor] | None = None, link: InputFromOutput | None = None, sse: bool = True,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """:meth:`forward` for residuals given factored, ``r_s = up_weight @ hidden_s + up_bias``.
 
@@ -134,10 +134,11 @@ class ManifoldSubspace(nn.Module):
                 it is recomputed in backward, so only the pre-activation is kept.
             link: the :class:`~fopasm._update.InputFromOutput` the marker's ``hidden`` was given: the
                 update of ``aux`` fills it, so the marker's backward rebuilds ``aux`` from ``aux_hat``.
+            sse: False: the sum of squares is not computed (returned as None).
 
         Returns:
             ``(center_hat, aux_hat, sse)``: the updated views and ``||r* - r^S||_F^2`` summed over the
-            batch, views and pixels (None when ``project=False``).
+            batch, views and pixels (None when ``project=False`` or ``sse=False``).
         """
         check_views(center, aux, self.channels)
         x1, x, h = center.flatten(-2), aux.flatten(-2).flatten(0, 1), hidden.flatten(0, 1)
@@ -154,10 +155,10 @@ class ManifoldSubspace(nn.Module):
         z0 = _affine(w_d, up_bias, b_d)  # W_down^S up_bias + b_down^S, or None
         e, f = up_weight - w_u @ m, _bias_error(up_bias, w_u, z0, b_u)  # r_s - r^S_s = e g_s + f
 
-        def low_rank(h: Tensor) -> tuple[Tensor, Tensor]:
+        def low_rank(h: Tensor) -> tuple[Tensor, Tensor | None]:
             g = h if act is None else act(h)
             z = proj(m, g)
-            return (z if z0 is None else z + z0[:, None].to(z.dtype)), _factored_sse(g, e, f)
+            return (z if z0 is None else z + z0[:, None].to(z.dtype)), (_factored_sse(g, e, f) if sse else None)
 
         if act is not None and torch.is_grad_enabled() and h.requires_grad:
             # The activation is recomputed in backward: the pre-activation alone is kept, not both.
@@ -168,10 +169,12 @@ class ManifoldSubspace(nn.Module):
         z1 = z1 if b_d is None else z1 + b_d[:, None].to(z1.dtype)
         aux_hat = AffineUpdate.apply(x, z, w_u, b_u, self.gamma, p, link)
         center_hat = AffineUpdate.apply(x1, z1, w_u, b_u, self.gamma, p)
-        sse = _center_sse(x1, z1, w_u, b_u) + sse_aux
-        sse = sse if link is None else link.after(sse, aux_hat)  # backward via aux_hat, which fills the link
+        total = None
+        if sse:
+            total = _center_sse(x1, z1, w_u, b_u) + sse_aux
+            total = total if link is None else link.after(total, aux_hat)  # backward via aux_hat, which fills the link
         return (center_hat.unflatten(-1, center.shape[-2:]),
-                aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), sse)
+                aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), total)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, rank={self.rank}, lowpass={self.lowpass}, project={self.project}"
