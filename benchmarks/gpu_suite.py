@@ -9,12 +9,12 @@ run cut short keeps what it measured):
 1. ``block``: one FoP-ASM block (4 auxiliary views, batch 1) against its GEMMs (``bench_block.GemmFloor``:
    the five 1x1 projections alone) at MiT-B2's four stage sizes for 480x640; forward (eval, no grad)
    and forward+backward (train, dropout on); CUDA events, medians of alternating runs.
-2. ``models_fp32``: LFX vs CMNeXt (B2 and B4, 480x640, 5 views, batch 1 and 2): forward latency,
-   training step (forward, backward, AdamW) and peak ``max_memory_allocated`` above the memory in use
+2. ``models_fp32``: LFX vs CMNeXt (B2 and B4, 480x640, 5 views, batch 1 and 2): forward latency
+   (inference: eval, no grad, ``need_loss=False``), training step (forward, backward, AdamW) and peak ``max_memory_allocated`` above the memory in use
    before the run; alternating runs (``_common.time_alternating``); ratios LFX/CMNeXt are medians of
    the per-round ratios.
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
-   (``torch.profiler``'s device events) of one forward and one forward+backward, fp32 eager, batch 1.
+   (``torch.profiler``'s device events) of one forward (as in 2) and one forward+backward, fp32 eager, batch 1.
 4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).
 5. ``compiled_fp32``, ``compiled_bf16``: forward and training step of ``torch.compile``d models at
    batch 1 (no memory figures), compile time apart, and the compiled logits' largest difference from eager.
@@ -139,7 +139,7 @@ def forward_fn(model, x, dtype):
     def run():
         model.eval()
         with torch.no_grad(), autocast(x.device, dtype):
-            return model(x)
+            return model(x, need_loss=False)  # inference: no regularization loss
     return run
 
 
