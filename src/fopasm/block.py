@@ -151,7 +151,8 @@ class FoPASM(nn.Module):
             new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
-            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss)  # whole tensors, few operators
+            # whole tensors, few operators
+            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
@@ -164,7 +165,7 @@ class FoPASM(nn.Module):
             new_center, new_aux, sse = self.subspace.forward_factored(
                 center, aux, hidden, mk.up.weight[:, :, 0, 0], mk.up.bias, mk.act, link=link,
                 sse=need_loss and self.reg is not None)
-            if self.reg is None or sse is None or not need_loss:
+            if sse is None:  # not asked for (no regularization, or need_loss=False), or project=False
                 return FoPASMOutput(new_center, new_aux, self._loss(center, None, need_loss))
             return FoPASMOutput(new_center, new_aux, self.reg.weight * sse / ((aux.shape[1] + 1) * center.numel()))
         residuals = aux if self.marker is None else self.marker(center, aux)

@@ -172,7 +172,8 @@ class ManifoldSubspace(nn.Module):
         total = None
         if sse:
             total = _center_sse(x1, z1, w_u, b_u) + sse_aux
-            total = total if link is None else link.after(total, aux_hat)  # backward via aux_hat, which fills the link
+            if link is not None:  # backward via aux_hat, which fills the link
+                total = link.after(total, aux_hat)
         return (center_hat.unflatten(-1, center.shape[-2:]),
                 aux_hat.unflatten(0, aux.shape[:2]).unflatten(-1, aux.shape[-2:]), total)
 
