@@ -2,11 +2,14 @@
 
     python benchmarks/bench_overhead.py [--threads 1] [--repeats 15] [--warmup 3] [--size 480 640] [--views 5]
         [--variant b2] [--batch 1] [--compile] [--no-forward] [--no-train] [--no-memory] [--block-share]
-        [--steady-allocator] [--need-loss] [--name overhead]
+        [--steady-allocator] [--need-loss] [--plain-adamw] [--name overhead]
 
 Parameters, MACs (torch.utils.flop_counter.FlopCounterMode; MACs = FLOPs / 2), forward latency (eval,
 no grad, ``need_loss=False``: inference, which reads no regularization loss; ``--need-loss`` times the
-forward that computes it), training-step latency (forward, backward, AdamW step) and peak memory, for ``--batch`` (default 1). The two
+forward that computes it), training-step latency (forward, backward, AdamW step: the main job's optimizer,
+``lfx.optim.build_optimizer``, fused where PyTorch has the kernel; ``--plain-adamw`` gives
+``torch.optim.AdamW(model.parameters())`` in PyTorch's default implementation, what every training-step figure
+before 2026-12-22's thirteenth session measured) and peak memory, for ``--batch`` (default 1). The two
 models are timed in alternation (lfx, cmnext, lfx, ...) so machine noise hits both alike; medians of
 ``--repeats`` runs after warm-up. Peak memory: each model and mode runs in a fresh subprocess, after a
 warm-up run; on CUDA ``max_memory_allocated`` above the allocation before the run, on CPU the resident
@@ -52,6 +55,7 @@ from _common import (
     write_results,
 )
 from lfx.models import build_lfx
+from lfx.optim import build_optimizer
 
 from fopasm import FoPASM
 
@@ -69,8 +73,17 @@ def count_macs(model: torch.nn.Module, x: torch.Tensor) -> int:
     return counter.get_total_flops() // 2
 
 
-def train_step_fn(model, x, target):
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
+def train_step_fn(model, x, target, plain: bool = False):
+    """One training step as a function: forward, cross-entropy plus the FoP-ASM loss, backward, AdamW.
+
+    The main job's optimizer (its three groups, fused where PyTorch has the kernel), or with ``plain``
+    ``torch.optim.AdamW(model.parameters())`` in PyTorch's default implementation (on the CPU a loop of a
+    dozen operators per parameter).
+    """
+    if plain:
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
+    else:  # a compiled model's parameters, named as the model's own
+        opt = build_optimizer(getattr(model, "_orig_mod", model), lr=1e-5, weight_decay=0.01)
 
     def step():
         model.train()
@@ -130,7 +143,7 @@ def peak_memory_child(args) -> None:
     x = torch.randn(args.batch, args.views, 3, *args.size, device=device)
     target = torch.randint(0, 14, (args.batch, *args.size), device=device)
     if args.mode == "train_step":
-        run = train_step_fn(model, x, target)
+        run = train_step_fn(model, x, target, plain=args.plain_adamw)
     else:
         def run():
             with torch.no_grad():
@@ -142,7 +155,8 @@ def peak_memory_child(args) -> None:
 def peak_memory(name: str, mode: str, args) -> int:
     cmd = [sys.executable, __file__, "--child", name, "--mode", mode, "--variant", args.variant, "--batch", str(args.batch),
            "--views", str(args.views), "--size", *map(str, args.size), "--threads", str(args.threads),
-           "--device", args.device, *(["--need-loss"] if args.need_loss else [])]
+           "--device", args.device, *(["--need-loss"] if args.need_loss else []),
+           *(["--plain-adamw"] if args.plain_adamw else [])]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **MEMORY_ENV}).stdout
     return json.loads(out.strip().splitlines()[-1])["peak"]
 
@@ -167,6 +181,9 @@ def main() -> None:
                         help="keep glibc from trimming the heap in the timed runs (no page faults once warm)")
     parser.add_argument("--need-loss", action="store_true",
                         help="time the forward with need_loss=True (LFX also computes its regularization loss)")
+    parser.add_argument("--plain-adamw", action="store_true",
+                        help="the training step with torch.optim.AdamW(model.parameters()) in PyTorch's default "
+                             "implementation, not the main job's optimizer (build_optimizer: fused where available)")
     parser.add_argument("--compile", action="store_true",
                         help="time both models under torch.compile (inductor) instead of eagerly; no peak memory")
     parser.add_argument("--child", choices=("lfx", "cmnext", "lfx-ckpt"),
@@ -216,7 +233,7 @@ def main() -> None:
             fwd["lfx"]["blocks"] = blocks = blocks[-args.repeats:]
     train = None
     if not args.no_train:
-        train = time_alternating({n: train_step_fn(m, x, target) for n, m in runs.items()},
+        train = time_alternating({n: train_step_fn(m, x, target, plain=args.plain_adamw) for n, m in runs.items()},
                                  repeats=args.repeats, warmup=args.warmup, device=device)
         print("train", {n: v["median"] for n, v in train.items()}, flush=True)
     memory = None if args.compile or args.no_memory else \
@@ -277,7 +294,10 @@ def main() -> None:
           f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch {args.batch}, device {args.device}, "
           f"{args.threads} thread(s){', both models under torch.compile (inductor)' if args.compile else ''}; "
           f"forward with need_loss={args.need_loss}; "
-          f"latencies are medians of {args.repeats} alternating runs after {args.warmup} warm-up run(s); the "
+          + ("" if args.no_train else "training step with " + (
+              "torch.optim.AdamW(model.parameters()), PyTorch's default implementation; " if args.plain_adamw
+              else "the main job's AdamW (build_optimizer, fused where available); "))
+          + f"latencies are medians of {args.repeats} alternating runs after {args.warmup} warm-up run(s); the "
           f"per-round ratios pair each LFX run with the CMNeXt run beside it.\n\n"
           + markdown_table(["", f"CMNeXt-{args.variant.upper()}", f"LFX-{args.variant.upper()}", "LFX vs CMNeXt"], rows)
           + f"\n\nMachine: `{info}`\n")

@@ -25,6 +25,13 @@ def test_training_only_run_reports_the_interval_of_the_per_round_median(tmp_path
     assert len(ratios) == 6 and r["min"] == ratios[0] and r["max"] == ratios[-1]
     assert r["ci95"] == [ratios[0], ratios[-1]]  # 6 rounds: the 95% interval is the 1st and 6th order statistics
     assert "95% interval of the median" in md
+    assert "training step with the main job's AdamW (build_optimizer, fused where available)" in md
+
+
+def test_plain_adamw_run_records_it(tmp_path):
+    md, data = _run(tmp_path, "--no-forward", "--plain-adamw", "--repeats", "6")
+    assert data["args"]["plain_adamw"] and "training step with torch.optim.AdamW(model.parameters())" in md
+    assert len(data["train"]["lfx"]["all"]) == 6
 
 
 def test_forward_only_run_has_no_training_rows(tmp_path):
@@ -32,6 +39,7 @@ def test_forward_only_run_has_no_training_rows(tmp_path):
     assert data["train"] is None and "training step" not in md and "forward (ms)" in md
     assert set(data["ratios"]) == {"forward"}
     assert "forward with need_loss=False" in md  # inference: the default
+    assert "training step with" not in md
 
 
 def test_block_share_times_the_blocks_inside_lfx_forward(tmp_path):

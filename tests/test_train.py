@@ -3,6 +3,7 @@ the NaN guard, both SOD representations and a two-process torchrun (gloo) run.""
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -123,6 +124,37 @@ def test_optimizer_groups_and_schedule():
     assert warmup_poly(0, total=100, warmup=10) == pytest.approx(1e-6)
     assert warmup_poly(10, total=100, warmup=10) == pytest.approx(0.9**0.9)
     assert warmup_poly(100, total=100, warmup=10) == 0.0
+
+
+def _fused_cpu_adamw() -> bool:
+    try:
+        torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], fused=True)
+    except RuntimeError:
+        return False
+    return True
+
+
+def test_optimizer_fused_where_available_and_same_steps():
+    """The default picks AdamW's fused kernel where this PyTorch has one for the CPU, and it takes the steps
+    the loop implementation takes, with each group's decay and learning rate."""
+    torch.manual_seed(0)
+    model = train_lfx_urbanlf.engine.build_model(
+        train_lfx_urbanlf.parse_args([]), "seg", num_views=3, num_classes=3)
+    twin, start = copy.deepcopy(model), copy.deepcopy(model.state_dict())
+    auto = build_optimizer(model, lr=1e-2, weight_decay=0.05, gamma_lr_mult=10)
+    loop = build_optimizer(twin, lr=1e-2, weight_decay=0.05, gamma_lr_mult=10, fused=False)
+    assert all(g["fused"] is _fused_cpu_adamw() for g in auto.param_groups)
+    assert not any(g["fused"] for g in loop.param_groups)
+    for _ in range(3):
+        for m, opt in ((model, auto), (twin, loop)):
+            torch.manual_seed(1)
+            for p in m.parameters():
+                p.grad = torch.randn_like(p)
+            opt.step()
+    for name, p in model.named_parameters():
+        assert not torch.equal(p, start[name]), name
+    for (name, p), q in zip(model.named_parameters(), twin.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
 
 
 @pytest.mark.parametrize("script", ["train_lfx_urbanlf.py", "train_lfx_dutlf.py"])

@@ -10,7 +10,7 @@ __all__ = ["build_optimizer", "warmup_poly"]
 
 
 def build_optimizer(
-    model: nn.Module, *, lr: float, weight_decay: float, gamma_lr_mult: float = 1.0
+    model: nn.Module, *, lr: float, weight_decay: float, gamma_lr_mult: float = 1.0, fused: bool | None = None
 ) -> torch.optim.AdamW:
     """AdamW with three groups: weights (decayed), 1-D parameters (biases, norms, layer scales: no decay)
     and FoP-ASM's gammas (no decay, ``lr * gamma_lr_mult``).
@@ -20,6 +20,11 @@ def build_optimizer(
         lr: base learning rate.
         weight_decay: decay of the weights with two or more dimensions.
         gamma_lr_mult: learning-rate multiplier of parameters named ``*.gamma`` inside ``fopasm``.
+        fused: AdamW's fused kernel (one pass over each parameter and its state). ``None`` (the default):
+            fused where this PyTorch has it for the parameters' device (CUDA; the CPU from PyTorch 2.4),
+            else PyTorch's default implementation. On the CPU, whose default is a loop of a dozen
+            operators per parameter, the fused step of MiT-B0 LFX takes about a quarter of the time
+            (``benchmarks/results``: the whole training step of the main job ~9% less).
 
     Returns:
         The optimizer; each group carries ``lr_mult`` for the schedule.
@@ -39,7 +44,13 @@ def build_optimizer(
         {"params": ps, "weight_decay": spec[key][0], "lr": lr * spec[key][1], "lr_mult": spec[key][1], "name": key}
         for key, ps in groups.items() if ps
     ]
-    return torch.optim.AdamW(param_groups, lr=lr, betas=(0.9, 0.999), eps=1e-8)
+    options = {"lr": lr, "betas": (0.9, 0.999), "eps": 1e-8}
+    if fused is None:
+        try:  # PyTorch checks the devices here, in the constructor
+            return torch.optim.AdamW(param_groups, fused=True, **options)
+        except RuntimeError:  # no fused kernel for these parameters' device in this PyTorch
+            return torch.optim.AdamW(param_groups, **options)
+    return torch.optim.AdamW(param_groups, fused=fused, **options)
 
 
 def warmup_poly(step: int, *, total: int, warmup: int, power: float = 0.9, warmup_ratio: float = 1e-6) -> float:
