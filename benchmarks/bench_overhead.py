@@ -73,17 +73,17 @@ def count_macs(model: torch.nn.Module, x: torch.Tensor) -> int:
     return counter.get_total_flops() // 2
 
 
-def train_step_fn(model, x, target, plain: bool = False):
+def train_step_fn(model, x, target, plain: bool = False, fused: bool | None = None):
     """One training step as a function: forward, cross-entropy plus the FoP-ASM loss, backward, AdamW.
 
-    The main job's optimizer (its three groups, fused where PyTorch has the kernel), or with ``plain``
-    ``torch.optim.AdamW(model.parameters())`` in PyTorch's default implementation (on the CPU a loop of a
-    dozen operators per parameter).
+    The main job's optimizer (its three groups; ``fused`` as :func:`lfx.optim.build_optimizer` takes it,
+    ``None``: fused where PyTorch has the kernel), or with ``plain`` ``torch.optim.AdamW(model.parameters())``
+    in PyTorch's default implementation (on the CPU a loop of a dozen operators per parameter).
     """
     if plain:
         opt = torch.optim.AdamW(model.parameters(), lr=1e-5)
     else:  # a compiled model's parameters, named as the model's own
-        opt = build_optimizer(getattr(model, "_orig_mod", model), lr=1e-5, weight_decay=0.01)
+        opt = build_optimizer(getattr(model, "_orig_mod", model), lr=1e-5, weight_decay=0.01, fused=fused)
 
     def step():
         model.train()
@@ -293,7 +293,7 @@ def main() -> None:
     md = (f"# FoP-ASM overhead: LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()}\n\n"
           f"{args.size[0]}x{args.size[1]}, {args.views} views, 14 classes, batch {args.batch}, device {args.device}, "
           f"{args.threads} thread(s){', both models under torch.compile (inductor)' if args.compile else ''}; "
-          f"forward with need_loss={args.need_loss}; "
+          + ("" if args.no_forward else f"forward with need_loss={args.need_loss}; ")
           + ("" if args.no_train else "training step with " + (
               "torch.optim.AdamW(model.parameters()), PyTorch's default implementation; " if args.plain_adamw
               else "the main job's AdamW (build_optimizer, fused where available); "))

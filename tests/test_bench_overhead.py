@@ -26,6 +26,7 @@ def test_training_only_run_reports_the_interval_of_the_per_round_median(tmp_path
     assert r["ci95"] == [ratios[0], ratios[-1]]  # 6 rounds: the 95% interval is the 1st and 6th order statistics
     assert "95% interval of the median" in md
     assert "training step with the main job's AdamW (build_optimizer, fused where available)" in md
+    assert "forward with need_loss" not in md
 
 
 def test_plain_adamw_run_records_it(tmp_path):
