@@ -5,8 +5,9 @@
 LFX (5 views, 14 classes, batch 1, one thread). The compiled and the eager model share their weights
 and are timed in alternation (compiled, eager, compiled, ...), medians after ``--warmup`` runs each:
 forward (eval, no grad) and training step (forward, loss, backward, AdamW as the main job builds it,
-fused where available; the optimizer runs eagerly in both). Compile time is reported apart: the first compiled forward and the first compiled training
-step, each minus an eager run of the same. The compiled logits are checked against eager's.
+fused where available; the optimizer runs eagerly in both). Compile time is reported apart: the first
+compiled forward and the first compiled training step, each minus an eager run of the same. The compiled
+logits are checked against eager's.
 Writes results/compile_cpu.{md,json} (``--name`` picks another name).
 """
 
