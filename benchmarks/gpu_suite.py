@@ -10,8 +10,9 @@ run cut short keeps what it measured):
    the five 1x1 projections alone) at MiT-B2's four stage sizes for 480x640; forward (eval, no grad)
    and forward+backward (train, dropout on); CUDA events, medians of alternating runs.
 2. ``models_fp32``: LFX vs CMNeXt (B2 and B4, 480x640, 5 views, batch 1 and 2): forward latency
-   (inference: eval, no grad, ``need_loss=False``), training step (forward, backward, AdamW) and peak ``max_memory_allocated`` above the memory in use
-   before the run; alternating runs (``_common.time_alternating``); ratios LFX/CMNeXt are medians of
+   (inference: eval, no grad, ``need_loss=False``), training step (forward, backward, the main job's
+   AdamW: ``lfx.optim.build_optimizer``, fused where PyTorch has the kernel) and peak
+   ``max_memory_allocated`` above the memory in use before the run; alternating runs (``_common.time_alternating``); ratios LFX/CMNeXt are medians of
    the per-round ratios.
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
    (``torch.profiler``'s device events) of one forward (as in 2) and one forward+backward, fp32 eager, batch 1.
@@ -47,6 +48,7 @@ import torch.nn.functional as F
 from _common import machine, markdown_table, peak_memory_of, time_alternating, write_results
 from bench_block import STAGES, GemmFloor, block_train_step
 from bench_overhead import build
+from lfx.optim import build_optimizer
 
 from fopasm import FoPASM
 
@@ -143,9 +145,13 @@ def forward_fn(model, x, dtype):
     return run
 
 
-def train_fn(model, params, x, target, dtype):
-    """One training step: forward (under autocast), loss, backward, AdamW; fp16 with a GradScaler."""
-    opt = torch.optim.AdamW(params, lr=1e-5)
+def train_fn(model, owner, x, target, dtype):
+    """One training step: forward (under autocast), loss, backward, AdamW; fp16 with a GradScaler.
+
+    ``owner``: the eager module whose parameters ``model`` runs (itself, or what was compiled); the
+    optimizer is the main job's (:func:`lfx.optim.build_optimizer`: fused where PyTorch has the kernel).
+    """
+    opt = build_optimizer(owner, lr=1e-5, weight_decay=0.01)
     scaler = torch.amp.GradScaler(x.device.type) if dtype == torch.float16 else None
 
     def run():
@@ -181,14 +187,14 @@ def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> d
             t0 = time.perf_counter()
             got = forward_fn(m, x, dtype)()
             row["max_abs_diff_vs_eager"][name] = (got.logits.float() - want.logits.float()).abs().max().item()
-            train_fn(m, eager[name].parameters(), x, target, dtype)()
+            train_fn(m, eager[name], x, target, dtype)()
             _common.sync(device)
             row["compile_s"][name] = time.perf_counter() - t0  # the first forward and training step
     else:
         models = eager
     timing = partial(time_alternating, repeats=cfg["repeats"], warmup=cfg["warmup"], device=device)
     fwd = timing({n: forward_fn(m, x, dtype) for n, m in models.items()})
-    steps = {n: train_fn(m, eager[n].parameters(), x, target, dtype) for n, m in models.items()}
+    steps = {n: train_fn(m, eager[n], x, target, dtype) for n, m in models.items()}
     train = timing(steps)
     row.update(forward=fwd, train=train, forward_ratio=paired_ratio(fwd, "lfx", "cmnext"),
                train_ratio=paired_ratio(train, "lfx", "cmnext"))
