@@ -58,6 +58,10 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.steady_allocator and not steady_allocator():
         parser.error("--steady-allocator needs glibc (mallopt), which this process does not have")
+    try:
+        torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], fused=True)
+    except RuntimeError:
+        parser.error(f"needs AdamW's fused kernel for the CPU (PyTorch 2.4 or later); this is PyTorch {torch.__version__}")
     torch.set_num_threads(args.threads)
     cpu = torch.device("cpu")
     x = torch.randn(args.batch, VIEWS, 3, *args.size)

@@ -28,3 +28,13 @@ def count_calls(monkeypatch):
         return calls
 
     return install
+
+
+@pytest.fixture(scope="session")
+def fused_cpu_adamw() -> bool:
+    """Whether this PyTorch has AdamW's fused kernel for CPU parameters (from 2.4; it checks in the constructor)."""
+    try:
+        torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], fused=True)
+    except RuntimeError:
+        return False
+    return True

@@ -11,17 +11,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_optimizer
 
 
-def _fused_cpu_adamw() -> bool:
-    try:
-        import torch
-        torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], fused=True)
-    except RuntimeError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _fused_cpu_adamw(), reason="this PyTorch has no fused AdamW for the CPU (before 2.4)")
-def test_four_candidates_timed_in_rotation_and_paired(tmp_path):
+def test_four_candidates_timed_in_rotation_and_paired(tmp_path, fused_cpu_adamw):
+    if not fused_cpu_adamw:
+        pytest.skip("this PyTorch has no fused AdamW for the CPU (before 2.4)")
     data = bench_optimizer.main(["--batch", "1", "--repeats", "6", "--warmup", "1", "--name", str(tmp_path / "opt")])
     times, ratios = data["times"], data["ratios"]
     assert set(times) == {"cmnext fused", "cmnext loop", "lfx fused", "lfx loop"}

@@ -126,15 +126,7 @@ def test_optimizer_groups_and_schedule():
     assert warmup_poly(100, total=100, warmup=10) == 0.0
 
 
-def _fused_cpu_adamw() -> bool:
-    try:
-        torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], fused=True)
-    except RuntimeError:
-        return False
-    return True
-
-
-def test_optimizer_fused_where_available_and_same_steps():
+def test_optimizer_fused_where_available_and_same_steps(fused_cpu_adamw):
     """The default picks AdamW's fused kernel where this PyTorch has one for the CPU, and it takes the steps
     the loop implementation takes, with each group's decay and learning rate."""
     torch.manual_seed(0)
@@ -143,7 +135,7 @@ def test_optimizer_fused_where_available_and_same_steps():
     twin, start = copy.deepcopy(model), copy.deepcopy(model.state_dict())
     auto = build_optimizer(model, lr=1e-2, weight_decay=0.05, gamma_lr_mult=10)
     loop = build_optimizer(twin, lr=1e-2, weight_decay=0.05, gamma_lr_mult=10, fused=False)
-    assert all(g["fused"] is _fused_cpu_adamw() for g in auto.param_groups)
+    assert all(g["fused"] is fused_cpu_adamw for g in auto.param_groups)
     assert not any(g["fused"] for g in loop.param_groups)
     for _ in range(3):
         for m, opt in ((model, auto), (twin, loop)):
