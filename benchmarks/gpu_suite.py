@@ -12,8 +12,8 @@ run cut short keeps what it measured):
 2. ``models_fp32``: LFX vs CMNeXt (B2 and B4, 480x640, 5 views, batch 1 and 2): forward latency
    (inference: eval, no grad, ``need_loss=False``), training step (forward, backward, the main job's
    AdamW: ``lfx.optim.build_optimizer``, fused where PyTorch has the kernel) and peak
-   ``max_memory_allocated`` above the memory in use before the run; alternating runs (``_common.time_alternating``); ratios LFX/CMNeXt are medians of
-   the per-round ratios.
+   ``max_memory_allocated`` above the memory in use before the run; alternating runs
+   (``_common.time_alternating``); ratios LFX/CMNeXt are medians of the per-round ratios.
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
    (``torch.profiler``'s device events) of one forward (as in 2) and one forward+backward, fp32 eager, batch 1.
 4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).

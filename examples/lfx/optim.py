@@ -23,8 +23,8 @@ def build_optimizer(
         fused: AdamW's fused kernel (one pass over each parameter and its state). ``None`` (the default):
             fused where this PyTorch has it for the parameters' device (CUDA; the CPU from PyTorch 2.4),
             else PyTorch's default implementation. On the CPU, whose default is a loop of a dozen
-            operators per parameter, the fused step of MiT-B0 LFX takes about a quarter of the time
-            (``benchmarks/results``: the whole training step of the main job ~9% less).
+            operators per parameter, the main job's training step takes 7-8% less with it
+            (``benchmarks/bench_optimizer.py``, ``benchmarks/results/optimizer_cpu_b0_main_job.md``).
 
     Returns:
         The optimizer; each group carries ``lr_mult`` for the schedule.
