@@ -12,7 +12,7 @@ import resource
 import statistics
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import torch
@@ -144,6 +144,13 @@ def median_interval(values: list[float], level: float = 0.95) -> tuple[float, fl
         k += 1
         below += math.comb(n, k) / 2**n
     return (v[k - 1], v[n - k]) if k else None
+
+
+def per_round_summary(values: Iterable[float]) -> dict:
+    """Median, range and 95% interval of the median (:func:`median_interval`) of per-round values, such as
+    the ratios of the runs of one round of :func:`time_alternating` (adjacent runs, so slow drift cancels)."""
+    v = sorted(values)
+    return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
 
 
 def markdown_table(header: list[str], rows: list[list]) -> str:

@@ -15,13 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 
 import torch
 from _common import (
     machine,
     markdown_table,
-    median_interval,
+    per_round_summary,
     steady_allocator,
     time_alternating,
     write_results,
@@ -29,13 +28,6 @@ from _common import (
 from bench_overhead import build, train_step_fn
 
 VIEWS, CLASSES = 5, 14
-
-
-def _paired(a: list[float], b: list[float]) -> dict:
-    """Per-round ``a / b``: median, range and the median's 95% interval."""
-    ratios = [x / y for x, y in zip(a, b)]
-    return {"median": statistics.median(ratios), "min": min(ratios), "max": max(ratios),
-            "ci95": median_interval(ratios)}
 
 
 def _pct(r: dict) -> str:
@@ -69,10 +61,11 @@ def main(argv: list[str] | None = None) -> dict:
     fns = {f"{name} {impl}": train_step_fn(build(name, args.variant, VIEWS, cpu), x, target, fused=impl == "fused")
            for name in ("cmnext", "lfx") for impl in ("fused", "loop")}
     t = time_alternating(fns, repeats=args.repeats, warmup=args.warmup)
-    ratios = {
-        **{f"{name} fused/loop": _paired(t[f"{name} fused"]["all"], t[f"{name} loop"]["all"]) for name in ("cmnext", "lfx")},
-        **{f"lfx/cmnext {impl}": _paired(t[f"lfx {impl}"]["all"], t[f"cmnext {impl}"]["all"]) for impl in ("fused", "loop")},
-    }
+    def ratio(a: str, b: str) -> dict:
+        return per_round_summary(x / y for x, y in zip(t[a]["all"], t[b]["all"]))
+
+    ratios = {**{f"{name} fused/loop": ratio(f"{name} fused", f"{name} loop") for name in ("cmnext", "lfx")},
+              **{f"lfx/cmnext {impl}": ratio(f"lfx {impl}", f"cmnext {impl}") for impl in ("fused", "loop")}}
     v = args.variant.upper()
     rows = [[f"training step, {impl} (ms)", f"{t[f'cmnext {impl}']['median'] * 1e3:.0f}",
              f"{t[f'lfx {impl}']['median'] * 1e3:.0f}", _pct(ratios[f"lfx/cmnext {impl}"])] for impl in ("fused", "loop")]

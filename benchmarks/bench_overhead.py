@@ -48,8 +48,8 @@ from _common import (
     MEMORY_ENV,
     machine,
     markdown_table,
-    median_interval,
     peak_memory_of,
+    per_round_summary,
     steady_allocator,
     time_alternating,
     write_results,
@@ -243,21 +243,16 @@ def main() -> None:
     def pct(a, b):
         return f"{100 * (a / b - 1):+.2f}%"
 
-    def summary(values):
-        """Median, 95% interval of the median and range of per-round values."""
-        v = sorted(values)
-        return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
-
     def paired(t):
-        """:func:`summary` of the per-round ratios lfx/cmnext: adjacent runs, so slow drift cancels."""
-        return summary(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
+        """:func:`per_round_summary` of the per-round ratios lfx/cmnext."""
+        return per_round_summary(a / b for a, b in zip(t["lfx"]["all"], t["cmnext"]["all"]))
 
     ratios = {name: paired(t) for name, t in (("forward", fwd), ("train", train)) if t}
     if blocks is not None:
         cm, lf = fwd["cmnext"]["all"], fwd["lfx"]["all"]
         # per round: the blocks' time over CMNeXt's forward, and LFX's forward without them over CMNeXt's
-        ratios["blocks_share"] = summary(t / c for t, c in zip(blocks, cm))
-        ratios["forward_without_blocks"] = summary((t - s) / c for t, s, c in zip(lf, blocks, cm))
+        ratios["blocks_share"] = per_round_summary(t / c for t, c in zip(blocks, cm))
+        ratios["forward_without_blocks"] = per_round_summary((t - s) / c for t, s, c in zip(lf, blocks, cm))
 
     rows = [
         ["parameters", f"{params['cmnext'] / 1e6:.3f}M", f"{params['lfx'] / 1e6:.3f}M", pct(params["lfx"], params["cmnext"])],
