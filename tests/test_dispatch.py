@@ -197,3 +197,23 @@ def test_cpu_dropout_masks_are_kept_at_one_byte_per_element(path):
     masks = [t for t in saved if is_mask(t)]
     assert masks, "no dropout mask among the saved tensors"
     assert all(t.dtype == torch.uint8 for t in masks), [(t.dtype, tuple(t.shape)) for t in masks]
+
+
+@pytest.mark.parametrize("cl", [False, True])
+def test_dropout_keep_mask_is_the_generators_words_against_the_quantized_threshold(cl):
+    """Each keep bit is one 16-bit word of the generator's raw 64-bit draws, kept where it is at least the
+    threshold of ``p`` quantized to 1/65536; the mask is uint8, laid out as asked, and the rate exact."""
+    from fopasm._update import dropout_keep_mask
+
+    shape, p = torch.Size([3, 5, 7]), 0.3  # 105 elements: the last 64-bit word is only partly used
+    torch.manual_seed(11)
+    keep, rate = dropout_keep_mask(shape, p, torch.device("cpu"), cl=cl)
+    torch.manual_seed(11)
+    words = torch.empty(27, dtype=torch.int64).random_(-(2**63), None).numpy().view("int16")[:105]
+    drop = round(p * 65536)
+    want = torch.from_numpy((words.astype("int64") + 32768 >= drop).astype("uint8"))
+    want = want.view(3, 7, 5).transpose(-1, -2) if cl else want.view(shape)
+    assert keep.dtype == torch.uint8 and keep.shape == shape
+    assert keep.transpose(-1, -2).is_contiguous() if cl else keep.is_contiguous()
+    assert torch.equal(keep, want)
+    assert rate == 1 - drop / 65536
