@@ -153,6 +153,17 @@ def per_round_summary(values: Iterable[float]) -> dict:
     return {"median": statistics.median(v), "min": v[0], "max": v[-1], "ci95": median_interval(v)}
 
 
+def percent_summary(r: dict, share: bool = False) -> str:
+    """A :func:`per_round_summary` as percentages: ``+5.42% (range ... to ..., 95% interval of the median ... to ...)``.
+
+    Each value is a ratio's excess over 1, or with ``share`` the value itself (a fraction of something).
+    """
+    def p(v: float) -> str:
+        return f"{100 * (v if share else v - 1):+.2f}%"
+    ci = "" if r["ci95"] is None else f", 95% interval of the median {p(r['ci95'][0])} to {p(r['ci95'][1])}"
+    return f"{p(r['median'])} (range {p(r['min'])} to {p(r['max'])}{ci})"
+
+
 def markdown_table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]

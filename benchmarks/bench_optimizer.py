@@ -21,6 +21,7 @@ from _common import (
     machine,
     markdown_table,
     per_round_summary,
+    percent_summary,
     steady_allocator,
     time_alternating,
     write_results,
@@ -28,12 +29,6 @@ from _common import (
 from bench_overhead import build, train_step_fn
 
 VIEWS, CLASSES = 5, 14
-
-
-def _pct(r: dict) -> str:
-    ci = r["ci95"]
-    interval = f"; 95% interval {(ci[0] - 1) * 100:+.2f}% to {(ci[1] - 1) * 100:+.2f}%" if ci else ""
-    return f"{(r['median'] - 1) * 100:+.2f}% (range {(r['min'] - 1) * 100:+.2f}% to {(r['max'] - 1) * 100:+.2f}%{interval})"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -68,8 +63,8 @@ def main(argv: list[str] | None = None) -> dict:
               **{f"lfx/cmnext {impl}": ratio(f"lfx {impl}", f"cmnext {impl}") for impl in ("fused", "loop")}}
     v = args.variant.upper()
     rows = [[f"training step, {impl} (ms)", f"{t[f'cmnext {impl}']['median'] * 1e3:.0f}",
-             f"{t[f'lfx {impl}']['median'] * 1e3:.0f}", _pct(ratios[f"lfx/cmnext {impl}"])] for impl in ("fused", "loop")]
-    rows.append(["fused over loop, per round", _pct(ratios["cmnext fused/loop"]), _pct(ratios["lfx fused/loop"]), ""])
+             f"{t[f'lfx {impl}']['median'] * 1e3:.0f}", percent_summary(ratios[f"lfx/cmnext {impl}"])] for impl in ("fused", "loop")]
+    rows.append(["fused over loop, per round", percent_summary(ratios["cmnext fused/loop"]), percent_summary(ratios["lfx fused/loop"]), ""])
     info = machine(args.threads)
     md = (f"# The main job's training step: AdamW fused against its loop implementation\n\n"
           f"{args.size[0]}x{args.size[1]}, {VIEWS} views, {CLASSES} classes, batch {args.batch}, CPU, "

@@ -50,6 +50,7 @@ from _common import (
     markdown_table,
     peak_memory_of,
     per_round_summary,
+    percent_summary,
     steady_allocator,
     time_alternating,
     write_results,
@@ -260,11 +261,8 @@ def main() -> None:
     ]
     def paired_row(label, r, share=False):
         """``r``'s median, range and interval as percentages: a ratio's excess over 1, or (``share``) ``r`` itself."""
-        def p(v):
-            return f"{100 * v:+.2f}%" if share else pct(v, 1)
-        ci = "" if r["ci95"] is None else f", 95% interval of the median {p(r['ci95'][0])} to {p(r['ci95'][1])}"
         return [f"{label}, median of per-round ratios (range{'' if r['ci95'] is None else '; interval'})", "", "",
-                f"{p(r['median'])} (range {p(r['min'])} to {p(r['max'])}{ci})"]
+                percent_summary(r, share)]
 
     if fwd:
         rows.append(["forward (ms)", f"{fwd['cmnext']['median'] * 1e3:.0f}", f"{fwd['lfx']['median'] * 1e3:.0f}",
