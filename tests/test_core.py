@@ -217,7 +217,11 @@ def test_float32_matches_reference_with_dropout(path, b, a, c, hw, seed, drop):
     keep = None if keep is None else (keep[0].double(), keep[1].double(), keep[2])
     want, want_grads = reference_grads(ref, center.double(), aux.double(), keep)
     assert_all_close(got, want, scaled=1e-5)
-    assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
+    # The blocked path's backward rebuilds the views X from its output, X = X^ - gamma keep / rate r
+    # (InputFromOutput, a copy of the views fewer kept): X^'s rounding enters S = (X - X_c) / tau, so its
+    # input gradients are ~3x further off (b=1, a=3, c=64, 7x8, seed 334, p=0.5: 1.21e-5, 3.8e-6 with
+    # the block checkpointed, which keeps X; the flat path 6e-7).
+    assert_all_close(got_grads[:2], want_grads[:2], scaled=2e-5 if path == "blocked" else 1e-5)
     assert_param_grads_close(block, center, aux, want, got_grads, want_grads)
 
 
