@@ -205,3 +205,26 @@ def test_whole_block_function_gradcheck_float64(bias, reg, form_name, approximat
     with form(form_name):
         args = (center, x, *[p.detach().clone().requires_grad_() if p is not None else None for p in params])
         assert torch.autograd.gradcheck(lambda *xs: fn(*xs) if reg else fn(*xs)[:2], args)
+
+
+@pytest.mark.parametrize("form_name", sorted(FORMS))
+def test_whole_block_function_with_exponents_far_apart(function_calls, form_name):
+    """One channel 10 above the rest (40 in one view): the other terms of the log-sum-exp fall below the
+    floor (e^-143 and e^-571), and the largest would overflow exp unshifted (S = 143 and 571); values
+    and gradients still equal float64's."""
+    block = randomize(FoPASM(16, drop=0.0), 0).train()
+    center = torch.zeros(2, 16, 3, 3)
+    aux = torch.zeros(2, 2, 16, 3, 3)
+    aux[:, :, 0] = 10.0
+    aux[:, :, 1] = -7.0
+    aux[1, 1, 2] = 40.0
+    aux = nhwc(aux)
+    with fopasm.impl("flat"):
+        got, got_grads = block_grads(block, center, aux)
+    assert len(function_calls.token_block) == 1
+    ref = copy.deepcopy(block).double()
+    want, want_grads = reference_grads(ref, center.double(), aux.double(), None)
+    assert all(torch.isfinite(t).all() for t in (*got, *got_grads) if t is not None)
+    assert_all_close(got, want, scaled=1e-5)
+    assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
+    assert_param_grads_close(block, center, aux, want, got_grads, want_grads)

@@ -33,7 +33,8 @@ being below float32 resolution), dropout draws 16-bit keep masks
 (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), on token matrices no GEMM,
 forward or backward, has fewer than 16 output columns (:func:`_lin`), and in training on token
 matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`), and with the
-default marker the whole block is (:mod:`fopasm._flat_train`: one autograd node). Elsewhere it
+default marker the whole block is (:mod:`fopasm._flat_train`: one autograd node, its log-sum-exp
+from powers of 2, :func:`fopasm._infer.lse_offset`, which backward reuses for the softmax). Elsewhere it
 is ``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
 
 Shapes: tokens ``(rows, c)`` or ``(views, n, c)`` (:func:`_token_views`); outputs in the inputs' layouts.

@@ -4,16 +4,18 @@ The flat path's training step on NHWC views (as CMNeXt's hub hands them over), f
 autocast, with the defaults' marker (both poolings merged by addition, GELU, no low-pass): the
 marker, its GELU and :mod:`fopasm._flat_update`'s subspace, update and loss in one node. Autograd
 costs some 13-20 us a node in backward on this project's CPU, and the block would otherwise run ~20
-of them (the difference and its scale, both poolings, ``log_softmax``, the weight products, GELU, the
-GEMMs and views); here backward also writes the views' gradient once,
-``dL/dX = dL/dX^ + dL/dS / tau + dL/dh W_x`` (the poolings' part from ``log_softmax``'s backward kernel:
-``dL/dS = dL/d(Phi/tau) (1/c + softmax_c S)``, since ``Phi / tau = mean_c S + logsumexp_c S``), where
-autograd materializes each pooling's gradient and sums three.
+of them (the difference and its scale, both poolings, the log-sum-exp, the weight products, GELU, the
+GEMMs and views); here backward also writes the views' gradient once. With the marker as
+:func:`fopasm._infer.lse_offset` computes it,
 
-    S = (X - X_c) / tau;  Phi / tau = 2 mean_c S - mean_c log_softmax_c S
-    h = W_x X + tau (W_z W_q) (Phi / tau) + (W_z b_q + b_down);  g = GELU(h)
+    S = (X - X_c) / tau;  Phi = mean_c X + q,  q = tau logsumexp_c S - mean_c X_c
+    h = (W_x + w_phi 1^T / c) X + w_phi q + (W_z b_q + b_down),  w_phi = W_z W_q;  g = GELU(h)
 
-then the update (:func:`fopasm._flat_update.update_function`'s form) from ``g``.
+then the update (:func:`fopasm._flat_update.update_function`'s form) from ``g``. Backward takes the
+softmax from the saved powers ``E = exp(S - max_c S)`` and their row sums, with no ``exp``:
+
+    dL/dX = dL/dX^ + (dL/dh^T w_phi) E / sum_c E + dL/dh (W_x + w_phi 1^T / c)
+    dL/dX_c = (the update's) - sum_views [(dL/dh^T w_phi) (E / sum_c E + 1 / c)]
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from torch import nn
 
 from ._flat_update import update_backward, update_forward
-from ._infer import _affine, merged_pools, scaled_diff
+from ._infer import _affine, lse_offset
 
 __all__ = ["TokenBlock", "token_block_applies"]
 
@@ -50,51 +52,50 @@ class TokenBlock(torch.autograd.Function):
         n = hh * ww
         rows = b * a * n
         x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
-        phi, ls = merged_pools(scaled_diff(x1, x, (b, a, n, c), tau))  # Phi / tau, log_softmax_c S
+        q, e, total = lse_offset(x1, x, (b, a, n, c), tau)  # Phi - mean_c X; E = exp(S - max_c S), sum_c E
         w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
         wq = w_q.flatten(1)  # (embed, 1)
         w_phi = torch.mv(w_z, wq[:, 0])  # (hidden,)
+        w_xp = torch.add(w_x, w_phi.unsqueeze(1), alpha=1.0 / c)  # W_x + w_phi 1^T / c: Phi's mean_c X
         bias = _affine(w_z, b_q, b_down)
         if bias is None:
-            ht = torch.outer(w_phi * tau, phi)
+            ht = torch.outer(w_phi, q)
         else:
-            ht = torch.addr(bias.unsqueeze(1).expand(-1, rows), w_phi, phi, alpha=tau)
-        ht.addmm_(w_x, x.t())  # h^T, (hidden, rows)
+            ht = torch.addr(bias.unsqueeze(1).expand(-1, rows), w_phi, q)
+        ht.addmm_(w_xp, x.t())  # h^T, (hidden, rows)
         gt = torch.nn.functional.gelu(ht, approximate=approximate)
         weights = (w_up.flatten(1), b_up, w_sd.flatten(1), b_sd, w_su.flatten(1), b_su)
         center_hat, aux_hat, loss, inner = update_forward(center, x1, x, gt.t(), *weights, gamma, p, scale)
         ctx.n_update = len(inner.saved_tensors)
-        ctx.save_for_backward(*inner.saved_tensors, x, ls, phi, ht, w_z, w_x, wq, w_phi, b_q)
+        ctx.save_for_backward(*inner.saved_tensors, x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
         inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
         ctx.inner = inner
-        ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
+        ctx.meta = (shape, approximate, b_down is not None, bias is not None,
                     [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)])
         return center_hat, aux_hat, loss
 
     @staticmethod
     def backward(ctx, g_center, g_aux, g_loss):
         saved, inner = ctx.saved_tensors, ctx.inner
-        inner.saved_tensors, (x, ls, phi, ht, w_z, w_x, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
-        (b, a, c, hh, ww), tau, approximate, has_bdown, has_bias, wshapes = ctx.meta
-        n, rows = hh * ww, x.shape[0]
+        inner.saved_tensors, (x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
+        (b, a, c, hh, ww), approximate, has_bdown, has_bias, wshapes = ctx.meta
+        n = hh * ww
         (gc, grad_x1, g_aux_out, grad_g, grad_w_up, grad_b_up, grad_w_sd, grad_b_sd, grad_w_su, grad_b_su,
          grad_gamma) = update_backward(inner, g_center, g_aux, g_loss)
         inner.saved_tensors = ()
         d_ht = torch.ops.aten.gelu_backward(grad_g.t(), ht, approximate=approximate)  # dL/dh^T, (hidden, rows)
-        grad_w_x = torch.mm(d_ht, x)
-        grad_w_phi = torch.mv(d_ht, phi).mul_(tau)
+        grad_w_x = torch.mm(d_ht, x)  # that of W_x + w_phi 1^T / c
+        grad_w_phi = torch.mv(d_ht, q).add_(grad_w_x.sum(1), alpha=1.0 / c)  # Phi = q + mean_c X
         grad_bias = d_ht.sum(1) if has_bias else None
-        d_phi = torch.mv(d_ht.t(), w_phi).mul_(tau)  # dL/d(Phi / tau), (rows,)
-        # dL/dS / tau = dL/d(Phi/tau) (1/c + softmax_c S) / tau: log_softmax's backward of -dL/d(Phi/tau) / (c tau)
-        # gives -d/(c tau) + softmax d / tau; then + 2 d / (c tau)
-        d = torch._log_softmax_backward_data(
-            (d_phi * (-1.0 / (c * tau))).unsqueeze(1).expand(rows, c), ls, -1, ls.dtype)
-        d.add_(d_phi.unsqueeze(1), alpha=2.0 / (c * tau))
-        grad_x1 = grad_x1.sub_(d.view(b, a, n, c).sum(1).view(b * n, c))  # X_c enters every view's S with -1/tau
+        d_phi = torch.mv(d_ht.t(), w_phi)  # dL/dPhi, (rows,)
+        d = torch.mul(e, torch.div(d_phi, total).unsqueeze(1))  # dL/dPhi softmax_c S: the log-sum-exp's part
+        # X_c enters every view's S with -1/tau (and its channel mean with -1)
+        grad_x1 = grad_x1.sub_(d.view(b, a, n, c).sum(1).view(b * n, c))
+        grad_x1.sub_(d_phi.view(b, a, n).sum(1).view(b * n, 1), alpha=1.0 / c)
         grad_x = d
         if g_aux_out is not None:
             grad_x.add_(g_aux_out)
-        grad_x.addmm_(d_ht.t(), w_x)  # + dL/dh W_x: the views' gradient, written once
+        grad_x.addmm_(d_ht.t(), w_xp)  # + dL/dh (W_x + w_phi 1^T / c): the views' gradient, written once
         grad_center = grad_x1.view(b, hh, ww, c).permute(0, 3, 1, 2)
         grad_center = grad_center if gc is None else torch.add(gc, grad_center)
         # W_phi = W_z W_q, bias = W_z b_q + b_down

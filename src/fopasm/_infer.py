@@ -4,11 +4,16 @@ The equations of :mod:`fopasm._flat` (LFX, Sec. III-D) for a block that needs no
 ``torch.no_grad()`` or ``torch.inference_mode()``, dropout off), on whole tensors, with what autograd
 would forbid:
 
-- the scaled view differences ``S = (X - X_c) / tau`` are formed once, and the log-sum-exp comes from
-  ``log_softmax`` over the channels, one fused kernel (its ``exp`` is the fast vectorized one of
-  PyTorch's softmax kernels, about twice as fast here as ``torch.exp``, and slowed little where its
-  results are subnormal), and the channel mean: ``logsumexp_c S = mean_c S - mean_c log_softmax_c S``, so
-  ``Phi / tau = 2 mean_c S - mean_c log_softmax_c S`` (``merge="add"``), two matrix-vector products;
+- the log-sum-exp is taken in base 2, ``logsumexp_c S = ln 2 (m + log2 sum_c 2^(log2(e) S - m))`` with ``m``
+  the row's maximum of ``log2(e) S``: on this project's CPU ``torch.exp2`` runs in about half the time of
+  ``torch.exp`` (262,144 elements: 142 against 263 us), once the terms below ``2^-126`` of the row's
+  largest are floored there (a subnormal result takes a slow path, about 4x slower; the largest term
+  contributes 1, so those are below float32 resolution). In training the floored powers ``E`` and their
+  row sums are saved, and the softmax ``E / sum_c E`` that backward needs takes no ``exp`` at all
+  (:func:`lse_offset`);
+- the mean pooling rides in the GEMM: ``Phi = mean_c D + tau logsumexp_c S = mean_c X + q`` with ``q =
+  tau logsumexp_c S - mean_c X_c`` (``merge="add"``), so ``W_x X + w_phi Phi = (W_x + w_phi 1^T / c) X +
+  w_phi q`` takes no pass over the views for their channel mean, only over the centers;
 - ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
   is one GEMM and a rank-1 (or 2) update;
 - the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
@@ -26,11 +31,17 @@ runs in about 25% less time than the flat path (``benchmarks/bench_paths.py``).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 __all__ = ["infer_block", "wants_infer"]
+
+_LOG2E, _LN2 = 1.0 / math.log(2.0), math.log(2.0)
+#: ``exp2``'s floor, float32's smallest normal exponent
+_EXP2_FLOOR = -126.0
 
 
 def _tokens(t: Tensor) -> Tensor | None:
@@ -84,15 +95,24 @@ def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: fl
     return torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
 
 
-def merged_pools(s: Tensor) -> tuple[Tensor, Tensor]:
-    """``(Phi / tau, log_softmax_c S)`` for ``merge="add"``: ``2 mean_c S - mean_c log_softmax_c S``, ``(rows,)``.
+def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``(q, E, sum_c E)`` of the default marker (``merge="add"``) from ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens.
 
-    Two matrix-vector products over the tokens, which run in about 0.8-0.9x the time of two channel
-    means and their combination; ``log_softmax_c S`` as ``(rows, c)`` (a view where ``s`` is contiguous).
+    ``q = Phi - mean_c X = tau logsumexp_c S - mean_c X_c`` ``(rows,)`` for ``S = (X - X_c) / tau``, ``shape``
+    ``(b, a, n, c)``; ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at
+    ``2^-126``; its row sums ``(rows,)``. The softmax over the channels is ``E / sum_c E``.
     """
-    c = s.shape[-1]
-    ls = torch.log_softmax(s, -1).reshape(-1, c)
-    return torch.mv(s.reshape(-1, c), s.new_full((c,), 2.0 / c)).addmv_(ls, s.new_full((c,), -1.0 / c)), ls
+    b, a, n, c = shape
+    k = _LOG2E / tau
+    s = x.new_empty(b * a * n, c)  # log2(e) S, row-major whatever the layouts of x1 (a transposed view at b = 1)
+    torch.add(x1.reshape(b, 1, n, c) * -k, x.view(b, a, n, c), alpha=k, out=s.view(b, a, n, c))
+    m = s.amax(-1, keepdim=True)
+    e = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_()
+    total = e.sum(-1)
+    lse2 = torch.log2(total).add_(m.view(-1))  # logsumexp_c S / ln 2
+    m1 = torch.mv(x1, x1.new_full((c,), 1.0 / c))  # mean_c X_c
+    q = torch.mul(lse2.view(b, a, n), tau * _LN2).sub_(m1.view(b, 1, n))
+    return q.view(-1), e, total
 
 
 def _addmm(bias: Tensor | None, w: Tensor, x: Tensor) -> Tensor:
@@ -122,26 +142,26 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
     x1 = _tokens(center)
     x1 = center.permute(0, 2, 3, 1).reshape(rows1, c) if x1 is None else x1  # (rows1, c), a copy if NCHW
     tau = mk.tau
-    # S = (X - X_c) / tau in one pass, then the pools from it: logsumexp_c S = mean_c S - mean_c log_softmax_c S
-    s = scaled_diff(x1, x, (b, a, n, c), tau)
-    if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # A / tau + P / tau
-        phi = merged_pools(s)[0].view(rows, 1)
-    else:
-        mean = s.mean(-1, keepdim=True)
-        if not mk.lse_pool:
-            phi = mean
-        else:
-            lse = torch.sub(mean, torch.log_softmax(s, -1).mean(-1, keepdim=True))
-            phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
-        phi = phi.view(rows, phi.shape[-1])  # Phi / tau, (rows, 1 or 2)
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
     w_z, w_x = w_down.split([w_down.shape[1] - c, c], dim=1)
     w_phi, bias = w_z @ w_q, _affine(w_z, b_q, b_down)
-    if bias is not None and phi.shape[1] == 1:  # bias + tau w_phi Phi^T / tau in one pass, then the GEMM onto it
-        ht = torch.addcmul(bias.unsqueeze(1), w_phi, phi.t(), value=tau).addmm_(w_x, x.t())
+    if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # Phi = mean_c X + q: the mean rides in W_x
+        phi, alpha = lse_offset(x1, x, (b, a, n, c), tau)[0].view(1, rows), 1.0
+        w_x = torch.add(w_x, w_phi, alpha=1.0 / c)
+    else:  # S = (X - X_c) / tau in one pass, then the pools from it
+        s = scaled_diff(x1, x, (b, a, n, c), tau)
+        mean = s.mean(-1, keepdim=True)
+        if not mk.lse_pool:
+            phi = mean
+        else:  # logsumexp_c S = mean_c S - mean_c log_softmax_c S
+            lse = torch.sub(mean, torch.log_softmax(s, -1).mean(-1, keepdim=True))
+            phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
+        phi, alpha = phi.view(rows, phi.shape[-1]).t(), tau  # (Phi / tau)^T, (1 or 2, rows)
+    if bias is not None and phi.shape[0] == 1:  # bias + w_phi Phi^T in one pass, then the GEMM onto it
+        ht = torch.addcmul(bias.unsqueeze(1), w_phi, phi, value=alpha).addmm_(w_x, x.t())
     else:
-        ht = _addmm(bias, w_x, x.t()).addmm_(w_phi, phi.t(), alpha=tau)
+        ht = _addmm(bias, w_x, x.t()).addmm_(w_phi, phi, alpha=alpha)
     act = mk_mods["act"]
     gt = F.gelu(ht, approximate=act.approximate) if type(act) is nn.GELU else act(ht)  # g^T, (hidden, rows)
     (w_sd, b_sd), (w_su, b_su) = _wb(sub_mods["down"]), _wb(sub_mods["up"])
