@@ -6,11 +6,15 @@ would forbid:
 
 - the log-sum-exp is taken in base 2, ``logsumexp_c S = ln 2 (m + log2 sum_c 2^(log2(e) S - m))`` with ``m``
   the row's maximum of ``log2(e) S``: on this project's CPU ``torch.exp2`` runs in about half the time of
-  ``torch.exp`` (262,144 elements: 142 against 263 us), once the terms below ``2^-126`` of the row's
-  largest are floored there (a subnormal result takes a slow path, about 4x slower; the largest term
-  contributes 1, so those are below float32 resolution). In training the floored powers ``E`` and their
-  row sums are saved, and the softmax ``E / sum_c E`` that backward needs takes no ``exp`` at all
-  (:func:`lse_offset`);
+  ``torch.exp`` (262,144 elements: 142 against 263 us). Its exponents are floored at -64 (:data:`_EXP2_FLOOR`):
+  with ``tau = 0.07`` real features put many terms far below the row's largest (inside LFX-B0, 47-74% of
+  them below ``2^-64``, 2-9% below ``2^-126``), and subnormal results are slow: ``exp2``'s about 4x here,
+  and on many x86 CPUs (Intel's) each multiplication with a subnormal result takes a microcode assist. At
+  ``2^-64`` the powers, and their products with gradients down to ``2^-62`` in backward, stay normal (on
+  this project's AMD CPU the floors -126 and -64 measured level inside LFX-B0's blocks). The largest term
+  contributes 1, so the floor changes the sum by at most ``c 2^-64``, below float64 resolution for up to
+  2048 channels. In training the floored powers ``E`` and their row sums are saved, and the softmax
+  ``E / sum_c E`` that backward needs takes no ``exp`` at all (:func:`lse_offset`);
 - the mean pooling rides in the GEMM: ``Phi = mean_c D + tau logsumexp_c S = mean_c X + q`` with ``q =
   tau logsumexp_c S - mean_c X_c`` (``merge="add"``), so ``W_x X + w_phi Phi = (W_x + w_phi 1^T / c) X +
   w_phi q`` takes no pass over the views for their channel mean, only over the centers;
@@ -40,8 +44,9 @@ from torch.nn import functional as F
 __all__ = ["infer_block", "wants_infer"]
 
 _LOG2E, _LN2 = 1.0 / math.log(2.0), math.log(2.0)
-#: ``exp2``'s floor, float32's smallest normal exponent
-_EXP2_FLOOR = -126.0
+#: The floor of ``exp2``'s exponents in :func:`lse_offset`: its powers and their products with gradients
+#: down to ``2^-62`` stay normal float32 numbers, and ``c 2^-64`` is below float64 resolution for c <= 2048.
+_EXP2_FLOOR = -64.0
 
 
 def _tokens(t: Tensor) -> Tensor | None:
@@ -100,7 +105,7 @@ def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: flo
 
     ``q = Phi - mean_c X = tau logsumexp_c S - mean_c X_c`` ``(rows,)`` for ``S = (X - X_c) / tau``, ``shape``
     ``(b, a, n, c)``; ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at
-    ``2^-126``; its row sums ``(rows,)``. The softmax over the channels is ``E / sum_c E``.
+    ``2^-64``; its row sums ``(rows,)``. The softmax over the channels is ``E / sum_c E``.
     """
     b, a, n, c = shape
     k = _LOG2E / tau
