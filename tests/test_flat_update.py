@@ -228,3 +228,22 @@ def test_whole_block_function_with_exponents_far_apart(function_calls, form_name
     assert_all_close(got, want, scaled=1e-5)
     assert_all_close(got_grads[:2], want_grads[:2], scaled=1e-5)
     assert_param_grads_close(block, center, aux, want, got_grads, want_grads)
+
+
+def test_whole_block_function_reads_parametrized_weights(function_calls):
+    """A weight computed by a parametrization (weight norm on W_down, an orthogonal W_up^S) is what the
+    Function gets: values and gradients, the parametrizations' own parameters included, equal float64's."""
+    from torch.nn.utils import parametrizations
+
+    block = randomize(FoPASM(8, drop=0.0), 3).train().double()
+    parametrizations.weight_norm(block.marker.down)
+    parametrizations.orthogonal(block.subspace.up)
+    center = randn(4, 2, 8, 3, 4)
+    aux = nhwc(randn(5, 2, 3, 8, 3, 4))
+    with fopasm.impl("flat"):
+        got, got_grads = block_grads(block, center, aux)
+    assert len(function_calls.token_block) == 1
+    with fopasm.impl("blocked"):  # the pixel-block path, autograd through the parametrizations
+        want, want_grads = block_grads(block, center, aux)
+    assert_all_close(got, want, rtol=1e-10, atol=1e-10)
+    assert_all_close(got_grads, want_grads, rtol=1e-9, atol=1e-9)

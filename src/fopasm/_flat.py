@@ -51,7 +51,7 @@ from torch import Tensor
 
 from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
-from ._infer import _affine, _tokens
+from ._infer import _affine, _tokens, conv_params
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -258,22 +258,25 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tu
     ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
     computed).
     """
-    mk, sub = block.marker, block.subspace
+    # submodules and parameters from the modules' dicts (nn.Module.__getattr__ costs ~2 us a read here)
+    mk, sub = block._modules["marker"], block._modules["subspace"]
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
-    p = sub.drop.p if sub.training else 0.0
-    reg = block.reg if need_loss else None
+    p = sub._modules["drop"].p if sub.training else 0.0
+    reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
     tokens = _tokens(aux) if cpu and aux.numel() else None  # (b*a*n, c), a view, or None
-    if tokens is not None and token_block_applies(block) and \
-            _plain(aux, center, mk.down.weight, mk.up.weight, sub.down.weight, sub.up.weight):
-        # the CPU's training step on token views with the default marker: the whole block as one Function
-        center_hat, aux_hat, loss = TokenBlock.apply(
-            center, tokens, mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias,
-            mk.up.weight, mk.up.bias, sub.down.weight, sub.down.bias, sub.up.weight, sub.up.bias, sub.gamma,
-            (b, a, c, hh, ww), mk.tau, mk.act.approximate, p, scale)
-        return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
+    if tokens is not None and token_block_applies(mk, sub):
+        mods, sub_mods = mk._modules, sub._modules
+        (w_down, b_down), (w_q, b_q), (w_up, b_up) = (conv_params(mods[k]) for k in ("down", "proj", "up"))
+        (w_sd, b_sd), (w_su, b_su) = conv_params(sub_mods["down"]), conv_params(sub_mods["up"])
+        if _plain(aux, center, w_down, w_up, w_sd, w_su):
+            # the CPU's training step on token views with the default marker: the whole block as one Function
+            center_hat, aux_hat, loss = TokenBlock.apply(
+                center, tokens, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su,
+                sub._parameters["gamma"], (b, a, c, hh, ww), mk.tau, mods["act"].approximate, p, scale)
+            return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
     x, x1 = _token_views(center, aux)  # (b*a*n, c) and (b*n, c), or (b*a, n, c) and (b, n, c)
     # D = X - X_c on views in memory order, so that X_c's gradient (a sum over the views) comes back in
     # the centers' layout

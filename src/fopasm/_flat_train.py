@@ -29,11 +29,10 @@ from ._infer import _affine, lse_offset
 __all__ = ["TokenBlock", "token_block_applies"]
 
 
-def token_block_applies(block) -> bool:
-    """Whether :class:`TokenBlock` computes this block's equations (its marker and subspace options)."""
-    mk, sub = block.marker, block.subspace
+def token_block_applies(mk, sub) -> bool:
+    """Whether :class:`TokenBlock` computes a block's equations, from its marker ``mk`` and subspace ``sub``."""
     return (mk is not None and mk.lse_pool and mk.mean_pool and mk.merge == "add" and mk.lowpass <= 1
-            and type(mk.act) is nn.GELU and sub.project and sub.lowpass <= 1)
+            and type(mk._modules["act"]) is nn.GELU and sub.project and sub.lowpass <= 1)
 
 
 class TokenBlock(torch.autograd.Function):

@@ -60,17 +60,23 @@ def _tokens(t: Tensor) -> Tensor | None:
 # what its smallest stages' arithmetic does.
 
 
-def _wb(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
-    """A 1x1 convolution's weight as a ``(out, in)`` matrix and its bias (None without one).
+def conv_params(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
+    """A convolution's weight and bias as it holds them (the bias None without one).
 
     From ``_parameters``, unless a parametrization computes the weight.
     """
     params = conv._parameters
     w = params.get("weight")
     w = conv.weight if w is None else w
-    if "bias" not in params:
-        return w.flatten(1), conv.bias
-    return w.flatten(1), params["bias"]
+    if "bias" in params:  # not params.get("bias", conv.bias), which reads conv.bias every time
+        return w, params["bias"]
+    return w, conv.bias
+
+
+def _wb(conv: nn.Module) -> tuple[Tensor, Tensor | None]:
+    """A 1x1 convolution's weight as a ``(out, in)`` matrix and its bias (:func:`conv_params`)."""
+    w, b = conv_params(conv)
+    return w.flatten(1), b
 
 
 def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
