@@ -22,7 +22,8 @@ would forbid:
   is one GEMM and a rank-1 (or 2) update;
 - the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
   ``X^ = X + gamma * (W_up^S (M g + beta) + b_up^S)`` with ``M = W_down^S W_up`` (``k x hidden``), one
-  GEMM of rank ``k + 1`` into the output (a row of ones carries the bias), and the regularization's
+  GEMM onto ``X + gamma (W_up^S beta + b_up^S)`` (as one GEMM of rank ``k + 1`` onto ``X``, a row of
+  ones carrying the constant, the four main-job stages ran 1.05x slower), and the regularization's
   ``sum ||r - r^S||^2 = sum ||E g + f||^2`` comes from the ``hidden x hidden`` Gram matrix of ``g``
   (``E = W_up - W_up^S M``, ``f = b_up - W_up^S beta - b_up^S``), as the pixel-block path computes it;
 - every GEMM writes ``R`` columns (tokens), never a few channels: the CPU's BLAS runs GEMMs with few
