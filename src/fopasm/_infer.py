@@ -101,10 +101,13 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
     )
 
 
-def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: float) -> Tensor:
-    """``S = (X - X_c) / tau`` in one pass: ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens, ``shape`` ``(b, a, n, c)``."""
+def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], scale: float) -> Tensor:
+    """``(X - X_c) * scale`` in one pass, ``(b*a*n, c)`` row-major whatever the layout of ``x1`` (a transposed
+    view at b = 1): ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens, ``shape`` ``(b, a, n, c)``."""
     b, a, n, c = shape
-    return torch.add(x1.view(b, 1, n, c) * (-1.0 / tau), x.view(b, a, n, c), alpha=1.0 / tau)
+    s = x.new_empty(b * a * n, c)
+    torch.add(x1.reshape(b, 1, n, c) * -scale, x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
+    return s
 
 
 def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -115,9 +118,7 @@ def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: flo
     ``2^-64``; its row sums ``(rows,)``. The softmax over the channels is ``E / sum_c E``.
     """
     b, a, n, c = shape
-    k = _LOG2E / tau
-    s = x.new_empty(b * a * n, c)  # log2(e) S, row-major whatever the layouts of x1 (a transposed view at b = 1)
-    torch.add(x1.reshape(b, 1, n, c) * -k, x.view(b, a, n, c), alpha=k, out=s.view(b, a, n, c))
+    s = scaled_diff(x1, x, shape, _LOG2E / tau)  # log2(e) S
     m = s.amax(-1, keepdim=True)
     e = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_()
     total = e.sum(-1)
@@ -162,7 +163,7 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
         phi, alpha = lse_offset(x1, x, (b, a, n, c), tau)[0].view(1, rows), 1.0
         w_x = torch.add(w_x, w_phi, alpha=1.0 / c)
     else:  # S = (X - X_c) / tau in one pass, then the pools from it
-        s = scaled_diff(x1, x, (b, a, n, c), tau)
+        s = scaled_diff(x1, x, (b, a, n, c), 1.0 / tau)
         mean = s.mean(-1, keepdim=True)
         if not mk.lse_pool:
             phi = mean
