@@ -72,6 +72,27 @@ def test_inference_form_equals_the_autograd_path_in_float32(infer_calls, options
     torch.testing.assert_close(got[2], want[2].detach(), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("layout", ["nchw", "nhwc", "nchw-slice", "nhwc-slice", "nchw-expanded"])
+@pytest.mark.parametrize("options", [{}, {"merge": "cat"}])
+def test_inference_form_takes_centers_in_any_layout(infer_calls, layout, options):
+    """Centers NCHW, NHWC, sliced (neither) or broadcast across the batch: the equations' outputs and loss,
+    each output in its input's layout (the centers' residuals are formed channel-major only for NCHW)."""
+    block = randomize(FoPASM(6, dtype=torch.float64, **options), 5).eval()
+    wide = randn(2, 2, 6, 4, 7)
+    center = {"nchw": wide[..., :5].contiguous(), "nhwc": nhwc(wide[..., :5]), "nchw-slice": wide[..., :5],
+              "nhwc-slice": nhwc(wide)[..., :5], "nchw-expanded": wide[:1, :, :, :5].expand(2, -1, -1, -1)}[layout]
+    aux = nhwc(randn(3, 2, 3, 6, 4, 5))
+    with torch.no_grad(), fopasm.impl("flat"):
+        got = block(center, aux)
+    assert len(infer_calls) == 1
+    want = naive_block(block, center, aux)
+    for g, wnt in zip(got, want):
+        torch.testing.assert_close(g, wnt)
+    assert same_layout(got.aux, aux)
+    if layout in ("nchw", "nhwc"):
+        assert same_layout(got.center, center)
+
+
 def test_exponents_far_below_the_maximum_stay_exact(infer_calls):
     """View differences 100x tau apart (exp underflows below the floor): the log-sum-exp equals float64's."""
     block = randomize(FoPASM(16), 0).eval()

@@ -11,7 +11,8 @@ GEMMs and views); here backward also writes the views' gradient once. With the m
     S = (X - X_c) / tau;  Phi = mean_c X + q,  q = tau logsumexp_c S - mean_c X_c
     h = (W_x + w_phi 1^T / c) X + w_phi q + (W_z b_q + b_down),  w_phi = W_z W_q;  g = GELU(h)
 
-then the update (:func:`fopasm._flat_update.update_function`'s form) from ``g``. Backward takes the
+(``q`` in units of ``tau ln 2`` as :func:`~fopasm._infer.lse_offset` returns it, the scale riding in the
+rank-1 update), then the update (:func:`fopasm._flat_update.update_function`'s form) from ``g``. Backward takes the
 softmax from the saved powers ``E = exp(S - max_c S)`` and their row sums, with no ``exp``:
 
     dL/dX = dL/dX^ + (dL/dh^T w_phi) E / sum_c E + dL/dh (W_x + w_phi 1^T / c)
@@ -24,7 +25,7 @@ import torch
 from torch import nn
 
 from ._flat_update import update_backward, update_forward
-from ._infer import _affine, lse_offset
+from ._infer import _LN2, _affine, lse_offset
 
 __all__ = ["TokenBlock", "token_block_applies"]
 
@@ -51,16 +52,16 @@ class TokenBlock(torch.autograd.Function):
         n = hh * ww
         rows = b * a * n
         x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
-        q, e, total = lse_offset(x1, x, (b, a, n, c), tau)  # Phi - mean_c X; E = exp(S - max_c S), sum_c E
+        q, e, total, _ = lse_offset(x1, x, (b, a, n, c), tau)  # (Phi - mean_c X) / (tau ln 2); E, sum_c E
         w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
         wq = w_q.flatten(1)  # (embed, 1)
         w_phi = torch.mv(w_z, wq[:, 0])  # (hidden,)
         w_xp = torch.add(w_x, w_phi.unsqueeze(1), alpha=1.0 / c)  # W_x + w_phi 1^T / c: Phi's mean_c X
         bias = _affine(w_z, b_q, b_down)
         if bias is None:
-            ht = torch.outer(w_phi, q)
+            ht = torch.outer(w_phi, q).mul_(tau * _LN2)
         else:
-            ht = torch.addr(bias.unsqueeze(1).expand(-1, rows), w_phi, q)
+            ht = torch.addr(bias.unsqueeze(1).expand(-1, rows), w_phi, q, alpha=tau * _LN2)
         ht.addmm_(w_xp, x.t())  # h^T, (hidden, rows)
         gt = torch.nn.functional.gelu(ht, approximate=approximate)
         weights = (w_up.flatten(1), b_up, w_sd.flatten(1), b_sd, w_su.flatten(1), b_su)
@@ -69,7 +70,7 @@ class TokenBlock(torch.autograd.Function):
         ctx.save_for_backward(*inner.saved_tensors, x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
         inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
         ctx.inner = inner
-        ctx.meta = (shape, approximate, b_down is not None, bias is not None,
+        ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
                     [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)])
         return center_hat, aux_hat, loss
 
@@ -77,14 +78,15 @@ class TokenBlock(torch.autograd.Function):
     def backward(ctx, g_center, g_aux, g_loss):
         saved, inner = ctx.saved_tensors, ctx.inner
         inner.saved_tensors, (x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
-        (b, a, c, hh, ww), approximate, has_bdown, has_bias, wshapes = ctx.meta
+        (b, a, c, hh, ww), tau, approximate, has_bdown, has_bias, wshapes = ctx.meta
         n = hh * ww
         (gc, grad_x1, g_aux_out, grad_g, grad_w_up, grad_b_up, grad_w_sd, grad_b_sd, grad_w_su, grad_b_su,
          grad_gamma) = update_backward(inner, g_center, g_aux, g_loss)
         inner.saved_tensors = ()
         d_ht = torch.ops.aten.gelu_backward(grad_g.t(), ht, approximate=approximate)  # dL/dh^T, (hidden, rows)
         grad_w_x = torch.mm(d_ht, x)  # that of W_x + w_phi 1^T / c
-        grad_w_phi = torch.mv(d_ht, q).add_(grad_w_x.sum(1), alpha=1.0 / c)  # Phi = q + mean_c X
+        # Phi = q tau ln 2 + mean_c X
+        grad_w_phi = torch.addmv(grad_w_x.sum(1), d_ht, q, beta=1.0 / c, alpha=tau * _LN2)
         grad_bias = d_ht.sum(1) if has_bias else None
         d_phi = torch.mv(d_ht.t(), w_phi)  # dL/dPhi, (rows,)
         d = torch.mul(e, torch.div(d_phi, total).unsqueeze(1))  # dL/dPhi softmax_c S: the log-sum-exp's part

@@ -17,7 +17,8 @@ would forbid:
   ``E / sum_c E`` that backward needs takes no ``exp`` at all (:func:`lse_offset`);
 - the mean pooling rides in the GEMM: ``Phi = mean_c D + tau logsumexp_c S = mean_c X + q`` with ``q =
   tau logsumexp_c S - mean_c X_c`` (``merge="add"``), so ``W_x X + w_phi Phi = (W_x + w_phi 1^T / c) X +
-  w_phi q`` takes no pass over the views for their channel mean, only over the centers;
+  w_phi q`` takes no pass over the views for their channel mean, only over the centers (``q`` comes out of
+  :func:`lse_offset` in units of ``tau ln 2``, the scale riding in the rank-1 update);
 - ``W_q`` is folded into ``W_down`` (``Phi`` has one or two channels), so ``h = W_x X + w_phi Phi + b``
   is one GEMM and a rank-1 (or 2) update;
 - the auxiliary views' residuals ``r = W_up g + b_up`` are never formed: the update is
@@ -27,11 +28,16 @@ would forbid:
   ``sum ||r - r^S||^2 = sum ||E g + f||^2`` comes from the ``hidden x hidden`` Gram matrix of ``g``
   (``E = W_up - W_up^S M``, ``f = b_up - W_up^S beta - b_up^S``), as the pixel-block path computes it;
 - every GEMM writes ``R`` columns (tokens), never a few channels: the CPU's BLAS runs GEMMs with few
-  output columns 3-5x slower (see :func:`fopasm._flat._lin`).
+  output columns 3-5x slower (see :func:`fopasm._flat._lin`);
+- the centers are read in their layout once, by the log-sum-exp's first pass, which writes their tokens
+  scaled by ``-log2(e) / tau`` (the scale undone inside the centers' first GEMM); for NCHW centers
+  their residuals ``r^S_1`` are formed channel-major, ``(c, b*h*w)``, each sample's pixels contiguous as
+  in the maps. So NCHW centers are neither copied to tokens nor added back through a transposing view
+  (inside LFX-B0's forward the four blocks took 0.96-0.97x the time of copying them, 201 forwards).
 
 It takes views laid out as pixel tokens (NHWC, as CMNeXt's hub hands them over); the center may be
-NCHW (copied to tokens once) or NHWC. One block at the main job's four stages (MiT-B0, 64x64, batch 8)
-runs in about 25% less time than the flat path (``benchmarks/bench_paths.py``).
+NCHW or NHWC. One block at the main job's four stages (MiT-B0, 64x64, batch 8) runs in about 25% less
+time than the flat path (``benchmarks/bench_paths.py``).
 """
 
 from __future__ import annotations
@@ -54,6 +60,22 @@ def _tokens(t: Tensor) -> Tensor | None:
     """``(..., c, h, w)`` maps whose channels are contiguous per pixel as a ``(pixels, c)`` view, else None."""
     v = t.movedim(-3, -1)
     return v.reshape(-1, t.shape[-3]) if v.is_contiguous() else None
+
+
+def channels_last(t: Tensor) -> bool:
+    """Whether ``(..., c, h, w)`` maps are dense with each pixel's channels contiguous, from their strides.
+
+    ``t.movedim(-3, -1).is_contiguous()`` without making the view (an operator, a few microseconds).
+    """
+    shape, strides = t.shape, t.stride()
+    order = (*range(t.dim() - 3), t.dim() - 2, t.dim() - 1, t.dim() - 3)  # outermost first
+    expected = 1
+    for d in reversed(order):
+        if shape[d] != 1:
+            if strides[d] != expected:
+                return False
+            expected *= shape[d]
+    return True
 
 
 # Submodules and parameters are read from the modules' ``_modules`` and ``_parameters`` dicts: ``block.marker``
@@ -97,7 +119,7 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
         and aux.dtype in (torch.float32, torch.float64)
         and center.dtype == aux.dtype == sub._parameters["gamma"].dtype
         and not torch.is_autocast_enabled("cpu")
-        and (aux.shape[1] == 0 or aux.movedim(-3, -1).is_contiguous())
+        and (aux.shape[1] == 0 or channels_last(aux))
     )
 
 
@@ -110,27 +132,38 @@ def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], scale: 
     return s
 
 
-def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], tau: float) -> tuple[Tensor, Tensor, Tensor]:
-    """``(q, E, sum_c E)`` of the default marker (``merge="add"``) from ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens.
+def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int],
+               tau: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(q, E, sum_c E, X_1')`` of the default marker (``merge="add"``) from the centers' and the views' tokens.
 
-    ``q = Phi - mean_c X = tau logsumexp_c S - mean_c X_c`` ``(rows,)`` for ``S = (X - X_c) / tau``, ``shape``
-    ``(b, a, n, c)``; ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at
-    ``2^-64``; its row sums ``(rows,)``. The softmax over the channels is ``E / sum_c E``.
+    ``x1``: the centers' ``(b, h, w, c)`` channels-last view of any strides (of NCHW maps too) or their
+    ``(b*n, c)`` tokens; ``x``: ``(b*a*n, c)`` tokens; ``shape``: ``(b, a, n, c)``. With ``S = (X - X_c) / tau``:
+
+    - ``q = (Phi - mean_c X) / (tau ln 2) = log2 sum_c 2^(log2(e) S) - log2(e) mean_c X_c / tau``, ``(rows,)``
+      (``Phi - mean_c X = tau logsumexp_c S - mean_c X_c``; the caller scales by ``tau ln 2`` in its GEMM);
+    - ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at ``2^-64``, and its row
+      sums ``(rows,)``: the softmax over the channels is ``E / sum_c E``;
+    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b*n, c)`` row-major, scaled: the one pass that
+      reads ``x1`` in its layout writes them, and what else needs the centers' tokens may read them there.
     """
     b, a, n, c = shape
-    s = scaled_diff(x1, x, shape, _LOG2E / tau)  # log2(e) S
+    scale = _LOG2E / tau
+    xs = x.new_empty(b * n, c)
+    torch.mul(x1.reshape(b, n, c), -scale, out=xs.view(b, n, c))
+    s = x.new_empty(b * a * n, c)  # log2(e) S
+    torch.add(xs.view(b, 1, n, c), x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
     m = s.amax(-1, keepdim=True)
     e = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_()
     total = e.sum(-1)
-    lse2 = torch.log2(total).add_(m.view(-1))  # logsumexp_c S / ln 2
-    m1 = torch.mv(x1, x1.new_full((c,), 1.0 / c))  # mean_c X_c
-    q = torch.mul(lse2.view(b, a, n), tau * _LN2).sub_(m1.view(b, 1, n))
-    return q.view(-1), e, total
+    q = torch.log2(total).add_(m.view(-1)).view(b, a, n).add_(xs.sum(-1).view(b, 1, n), alpha=1.0 / c)
+    return q.view(-1), e, total, xs
 
 
-def _addmm(bias: Tensor | None, w: Tensor, x: Tensor) -> Tensor:
-    """``w @ x + bias[:, None]``."""
-    return torch.mm(w, x) if bias is None else torch.addmm(bias.unsqueeze(1), w, x)
+def _addmm(bias: Tensor | None, w: Tensor, x: Tensor, alpha: float = 1.0) -> Tensor:
+    """``alpha * w @ x + bias[:, None]``."""
+    if bias is None:
+        return torch.mm(w, x) if alpha == 1.0 else torch.mm(w, x).mul_(alpha)
+    return torch.addmm(bias.unsqueeze(1), w, x, alpha=alpha)
 
 
 def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
@@ -151,18 +184,19 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     rows1, rows = b * n, b * a * n
-    x = _tokens(aux) if a else aux.new_empty(0, c)  # (rows, c), a view
-    x1 = _tokens(center)
-    x1 = center.permute(0, 2, 3, 1).reshape(rows1, c) if x1 is None else x1  # (rows1, c), a copy if NCHW
+    x = aux.as_strided((rows, c), (c, 1)) if a else aux.new_empty(0, c)  # (rows, c), a view (channels-last)
+    x1 = center.permute(0, 2, 3, 1)  # (b, h, w, c), a view in the centers' layout
     tau = mk.tau
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
     w_z, w_x = w_down.split([w_down.shape[1] - c, c], dim=1)
     w_phi, bias = w_z @ w_q, _affine(w_z, b_q, b_down)
-    if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # Phi = mean_c X + q: the mean rides in W_x
-        phi, alpha = lse_offset(x1, x, (b, a, n, c), tau)[0].view(1, rows), 1.0
+    if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # Phi = mean_c X + q tau ln 2: the mean rides in W_x
+        q, _, _, x1 = lse_offset(x1, x, (b, a, n, c), tau)  # x1: the centers' tokens times -log2(e) / tau
+        phi, alpha, x1_scale = q.view(1, rows), tau * _LN2, -tau * _LN2
         w_x = torch.add(w_x, w_phi, alpha=1.0 / c)
     else:  # S = (X - X_c) / tau in one pass, then the pools from it
+        x1, x1_scale = x1.reshape(rows1, c), 1.0  # (rows1, c), a copy if NCHW
         s = scaled_diff(x1, x, (b, a, n, c), 1.0 / tau)
         mean = s.mean(-1, keepdim=True)
         if not mk.lse_pool:
@@ -190,17 +224,24 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
     else:  # W_up^S M g directly: one GEMM fewer, no more multiply-accumulates
         w_fold = w_su @ mat  # (c, hidden)
         aux_hat.addmm_(gt.t(), w_fold.t(), alpha=gamma)
-    aux_hat = aux_hat.view(b, a, hh, ww, c).permute(0, 1, 4, 2, 3)
-    # the centers: r*_1 = X_1, r^S_1 = W_up^S (W_down^S X_1 + b_down^S) + b_up^S, formed (a quarter of the views)
-    r1 = _addmm(b_sd, w_sd, x1.t()).t()  # (rows1, k)
-    r1 = torch.mm(r1, w_su.t()) if b_su is None else torch.addmm(b_su, r1, w_su.t())  # (rows1, c)
+    aux_hat = aux_hat.as_strided(aux.shape, aux.stride(), 0)  # (b, a, c, h, w) maps, channels-last like aux
+    # the centers: r*_1 = X_1, r^S_1 = W_up^S (W_down^S X_1 + b_down^S) + b_up^S, formed (a quarter of the
+    # views), in the centers' layout: channel-major for NCHW maps (each sample's pixels contiguous), else tokens
+    z1t = _addmm(b_sd, w_sd, x1.t(), alpha=x1_scale)  # (k, rows1)
+    if center.is_contiguous():
+        r1 = _addmm(b_su, w_su, z1t)  # (c, rows1)
+        r1_maps = r1.view(c, b, hh, ww).transpose(0, 1)
+    else:
+        r1 = torch.mm(z1t.t(), w_su.t()) if b_su is None else torch.addmm(b_su, z1t.t(), w_su.t())  # (rows1, c)
+        r1_maps = r1.view(b, hh, ww, c).permute(0, 3, 1, 2)
     center_hat = torch.empty_like(center)
-    torch.add(center, r1.view(b, hh, ww, c).permute(0, 3, 1, 2), alpha=gamma, out=center_hat)
+    torch.add(center, r1_maps, alpha=gamma, out=center_hat)
     reg = block._modules.get("reg")
     if reg is None or not need_loss:
         return center_hat, aux_hat, None
     scale = reg.weight / ((rows1 + rows) * c)
-    e1 = r1.sub_(x1).view(-1)
+    r1_maps.sub_(center)  # r^S_1 - X_1, in r1's memory
+    e1 = r1.view(-1)
     loss = torch.dot(e1, e1).mul_(scale)
     if rows:  # sum_t ||E g_t + f||^2 = <E^T E, G> + 2 (E^T f) . sum_t g_t + rows ||f||^2, G = g^T g
         e = w_up - w_fold if w_fold is not None else torch.addmm(w_up, w_su, mat, alpha=-1.0)  # (c, hidden)
