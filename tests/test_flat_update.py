@@ -194,7 +194,7 @@ def test_whole_block_function_gradcheck_float64(bias, reg, form_name, approximat
     mk, sub = block.marker, block.subspace
     g = torch.Generator().manual_seed(0)
     center = torch.randn(2, 5, 2, 3, dtype=torch.float64, generator=g, requires_grad=True)
-    x = torch.randn(2 * 2 * 2 * 3, 5, dtype=torch.float64, generator=g, requires_grad=True)
+    aux = torch.randn(2, 2, 2, 3, 5, dtype=torch.float64, generator=g).permute(0, 1, 4, 2, 3).requires_grad_()
     params = [mk.down.weight, mk.down.bias, mk.proj.weight, mk.proj.bias, mk.up.weight, mk.up.bias,
               sub.down.weight, sub.down.bias, sub.up.weight, sub.up.bias, sub.gamma]
     scale = 0.7 if reg else None
@@ -203,7 +203,7 @@ def test_whole_block_function_gradcheck_float64(bias, reg, form_name, approximat
         return _flat_train.TokenBlock.apply(*xs, (2, 2, 5, 2, 3), mk.tau, approximate, 0.0, scale)
 
     with form(form_name):
-        args = (center, x, *[p.detach().clone().requires_grad_() if p is not None else None for p in params])
+        args = (center, aux, *[p.detach().clone().requires_grad_() if p is not None else None for p in params])
         assert torch.autograd.gradcheck(lambda *xs: fn(*xs) if reg else fn(*xs)[:2], args)
 
 

@@ -33,7 +33,8 @@ being below float32 resolution), dropout draws 16-bit keep masks
 (:func:`~fopasm._update.dropout_keep_mask`, one draw for all views), on token matrices no GEMM,
 forward or backward, has fewer than 16 output columns (:func:`_lin`), and in training on token
 matrices the subspace, update and loss are one Function (:mod:`fopasm._flat_update`), and with the
-default marker the whole block is (:mod:`fopasm._flat_train`: one autograd node, its log-sum-exp
+default marker the whole block is (:mod:`fopasm._flat_train`: one autograd node, the views read as
+tokens inside it, its log-sum-exp
 from powers of 2, :func:`fopasm._infer.lse_offset`, which backward reuses for the softmax). Elsewhere it
 is ``torch.logsumexp``, ``torch.native_dropout`` (one fused kernel) and the plain GEMMs.
 
@@ -51,7 +52,7 @@ from torch import Tensor
 
 from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
-from ._infer import _affine, _tokens, conv_params
+from ._infer import _affine, channels_last, conv_params
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -266,17 +267,15 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tu
     p = sub._modules["drop"].p if sub.training else 0.0
     reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
-    tokens = _tokens(aux) if cpu and aux.numel() else None  # (b*a*n, c), a view, or None
-    if tokens is not None and token_block_applies(mk, sub):
+    if cpu and aux.numel() and channels_last(aux) and token_block_applies(mk, sub):
         mods, sub_mods = mk._modules, sub._modules
         (w_down, b_down), (w_q, b_q), (w_up, b_up) = (conv_params(mods[k]) for k in ("down", "proj", "up"))
         (w_sd, b_sd), (w_su, b_su) = conv_params(sub_mods["down"]), conv_params(sub_mods["up"])
         if _plain(aux, center, w_down, w_up, w_sd, w_su):
             # the CPU's training step on token views with the default marker: the whole block as one Function
-            center_hat, aux_hat, loss = TokenBlock.apply(
-                center, tokens, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su,
+            return TokenBlock.apply(
+                center, aux, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su,
                 sub._parameters["gamma"], (b, a, c, hh, ww), mk.tau, mods["act"].approximate, p, scale)
-            return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
     x, x1 = _token_views(center, aux)  # (b*a*n, c) and (b*n, c), or (b*a, n, c) and (b, n, c)
     # D = X - X_c on views in memory order, so that X_c's gradient (a sum over the views) comes back in
     # the centers' layout

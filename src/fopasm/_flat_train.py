@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from ._flat_update import update_backward, update_forward
-from ._infer import _LN2, _affine, lse_offset
+from ._infer import _LN2, _affine, channels_last, lse_offset
 
 __all__ = ["TokenBlock", "token_block_applies"]
 
@@ -37,20 +37,24 @@ def token_block_applies(mk, sub) -> bool:
 
 
 class TokenBlock(torch.autograd.Function):
-    """``(center_hat, aux_hat, loss)`` of a block from the center maps and the views' pixel tokens.
+    """``(center_hat, aux_hat, loss)`` of a block from the center maps and the views' channels-last maps.
 
-    ``center``: ``(b, c, h, w)``, any layout (``center_hat`` comes out in it); ``x``: ``(b*a*h*w, c)``;
+    ``center``: ``(b, c, h, w)``, any layout (``center_hat`` comes out in it); ``aux``: ``(b, a, c, h, w)``
+    with each pixel's channels contiguous (:func:`~fopasm._infer.channels_last`; ``aux_hat`` and its
+    gradient come out so): read as ``(b*a*h*w, c)`` pixel tokens inside the Function, so that autograd
+    runs no view nodes around it;
     then the block's parameters as its modules hold them (``w_down`` ``(hidden, embed + c, 1, 1)`` and so
     on; biases or None) and ``gamma``; ``shape``: the views' ``(b, a, c, h, w)``; ``approximate``: the
     GELU's; ``p``: the dropout rate; ``scale``: ``lambda / (S*C*H*W)`` or None (``loss`` is then None).
     """
 
     @staticmethod
-    def forward(ctx, center, x, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su, gamma,
+    def forward(ctx, center, aux, w_down, b_down, w_q, b_q, w_up, b_up, w_sd, b_sd, w_su, b_su, gamma,
                 shape, tau: float, approximate: str, p: float, scale):
         b, a, c, hh, ww = shape
         n = hh * ww
         rows = b * a * n
+        x = aux.as_strided((rows, c), (c, 1))  # the views' tokens
         x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
         q, e, total, _ = lse_offset(x1, x, (b, a, n, c), tau)  # (Phi - mean_c X) / (tau ln 2); E, sum_c E
         w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
@@ -67,19 +71,24 @@ class TokenBlock(torch.autograd.Function):
         weights = (w_up.flatten(1), b_up, w_sd.flatten(1), b_sd, w_su.flatten(1), b_su)
         center_hat, aux_hat, loss, inner = update_forward(center, x1, x, gt.t(), *weights, gamma, p, scale)
         ctx.n_update = len(inner.saved_tensors)
-        ctx.save_for_backward(*inner.saved_tensors, x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
+        ctx.save_for_backward(*inner.saved_tensors, aux, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
         inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
         ctx.inner = inner
         ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
-                    [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)])
-        return center_hat, aux_hat, loss
+                    [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)], aux.stride())
+        return center_hat, aux_hat.as_strided(aux.shape, aux.stride(), 0), loss
 
     @staticmethod
     def backward(ctx, g_center, g_aux, g_loss):
         saved, inner = ctx.saved_tensors, ctx.inner
-        inner.saved_tensors, (x, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
-        (b, a, c, hh, ww), tau, approximate, has_bdown, has_bias, wshapes = ctx.meta
+        inner.saved_tensors, (aux, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]
+        (b, a, c, hh, ww), tau, approximate, has_bdown, has_bias, wshapes, aux_strides = ctx.meta
         n = hh * ww
+        rows = b * a * n
+        x = aux.as_strided((rows, c), (c, 1))
+        if g_aux is not None:  # as tokens: a view if channels-last (as aux_hat went out), else a copy
+            g_aux = g_aux.as_strided((rows, c), (c, 1)) if channels_last(g_aux) else \
+                g_aux.permute(0, 1, 3, 4, 2).reshape(rows, c)
         (gc, grad_x1, g_aux_out, grad_g, grad_w_up, grad_b_up, grad_w_sd, grad_b_sd, grad_w_su, grad_b_su,
          grad_gamma) = update_backward(inner, g_center, g_aux, g_loss)
         inner.saved_tensors = ()
@@ -107,6 +116,6 @@ class TokenBlock(torch.autograd.Function):
             grad_w_z.addr_(grad_bias, b_q)
             grad_b_q = torch.mv(w_z.t(), grad_bias)
         grad_w_down = torch.cat([grad_w_z, grad_w_x], dim=1).view(wshapes[0])
-        return (grad_center, grad_x, grad_w_down, grad_bias if has_bdown else None, grad_w_q, grad_b_q,
+        return (grad_center, grad_x.as_strided(aux.shape, aux_strides, 0), grad_w_down, grad_bias if has_bdown else None, grad_w_q, grad_b_q,
                 grad_w_up.reshape(wshapes[2]), grad_b_up, grad_w_sd.reshape(wshapes[3]), grad_b_sd,
                 grad_w_su.reshape(wshapes[4]), grad_b_su, grad_gamma, None, None, None, None, None)

@@ -56,12 +56,6 @@ _LOG2E, _LN2 = 1.0 / math.log(2.0), math.log(2.0)
 _EXP2_FLOOR = -64.0
 
 
-def _tokens(t: Tensor) -> Tensor | None:
-    """``(..., c, h, w)`` maps whose channels are contiguous per pixel as a ``(pixels, c)`` view, else None."""
-    v = t.movedim(-3, -1)
-    return v.reshape(-1, t.shape[-3]) if v.is_contiguous() else None
-
-
 def channels_last(t: Tensor) -> bool:
     """Whether ``(..., c, h, w)`` maps are dense with each pixel's channels contiguous, from their strides.
 
