@@ -11,11 +11,11 @@ LFX against CMNeXt (FoP-ASM off):
 
 Both paths of the block are counted: ``flat`` (whole tensors, the CUDA and small-map path) and
 ``blocked`` (L2-sized pixel blocks, the CPU path for large maps); ``auto`` is what the CPU picks at that
-size. On the CPU the flat path takes two steps of its own (a floored log-sum-exp and 16-bit dropout
-masks, 4 operators more a block); ``flat, CUDA steps`` counts, on the CPU, the steps every other
+size. On the CPU the flat path takes two steps of its own (the log-sum-exp from ``log_softmax`` and 16-bit
+dropout masks, 7 operators more a block); ``flat, CUDA steps`` counts, on the CPU, the steps every other
 device takes (``torch.logsumexp``, ``torch.native_dropout``). A CPU forward without gradients on the
-flat path takes the CPU's inference form (``fopasm._infer``: about 40 operators a block, in place and
-with the residuals factored, fewer passes over the views for twice the operators), so the models'
+flat path takes the CPU's inference form (``fopasm._infer``: 30 operators a block, 45 with the loss, in
+place and with the residuals factored, fewer passes over the views for more operators), so the models'
 ``flat`` forward counts that; the budget is the flat path as every other device runs it. Counts do not
 depend on the machine, only on the shapes (the blocked path's loops grow with the map).
 Writes results/<name>.{md,json}.

@@ -18,8 +18,8 @@ batched ``baddbmm`` with the weights broadcast over the views (a view, no copy).
 from the convolutions' 4-d weights by ``flatten`` (whose gradient is a view too); the centers and the
 auxiliary views go through the subspace as one batch (centers first, so the auxiliary views and their
 gradients stay one contiguous block), and each weight enters the graph once. No pixel-block loops:
-one block at MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (23
-and 73 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
+one block at MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (24
+and 74 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
 at least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
 up against the blocked one is memory and arithmetic: autograd keeps the residuals ``r`` of every
 view (and the inputs) for backward, and ``r`` is formed; the blocked path keeps it factored and
