@@ -247,3 +247,27 @@ def test_whole_block_function_reads_parametrized_weights(function_calls):
         want, want_grads = block_grads(block, center, aux)
     assert_all_close(got, want, rtol=1e-10, atol=1e-10)
     assert_all_close(got_grads, want_grads, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("form_name", sorted(FORMS))
+def test_whole_block_function_outputs_can_be_changed_in_place(function_calls, form_name):
+    """What follows a block may change its outputs in place (an in-place activation, ``x += pos``): both are
+    tensors of their own, the views' maps in the views' layout, and the gradients equal those computed
+    out of place."""
+    block = randomize(FoPASM(8, drop=0.0), 6).train().double()
+    center = randn(7, 2, 8, 3, 4).requires_grad_()
+    aux = nhwc(randn(8, 2, 3, 8, 3, 4)).requires_grad_()
+    grads = []
+    for inplace in (False, True):
+        with fopasm.impl("flat"), form(form_name):
+            out = block(center, aux)
+        assert not out.aux._is_view() and out.aux.stride() == aux.stride()
+        if inplace:
+            new_center, new_aux = out.center.mul_(2.0), out.aux.add_(1.0)
+        else:
+            new_center, new_aux = out.center * 2.0, out.aux + 1.0
+        (new_center.square().sum() + new_aux.square().sum() + out.reg_loss).backward()
+        grads.append((center.grad, aux.grad))
+        center.grad = aux.grad = None
+    assert len(function_calls.token_block) == 2
+    assert_all_close(grads[0], grads[1], rtol=1e-12, atol=1e-12)

@@ -69,14 +69,18 @@ class TokenBlock(torch.autograd.Function):
         ht.addmm_(w_xp, x.t())  # h^T, (hidden, rows)
         gt = torch.nn.functional.gelu(ht, approximate=approximate)
         weights = (w_up.flatten(1), b_up, w_sd.flatten(1), b_sd, w_su.flatten(1), b_su)
-        center_hat, aux_hat, loss, inner = update_forward(center, x1, x, gt.t(), *weights, gamma, p, scale)
+        # the views' outputs written into maps of aux's layout: a tensor of its own, not a view (so that what
+        # follows may change it in place)
+        aux_hat = torch.empty_strided(aux.shape, aux.stride(), dtype=aux.dtype, device=aux.device)
+        center_hat, _, loss, inner = update_forward(center, x1, x, gt.t(), *weights, gamma, p, scale,
+                                                    aux_out=aux_hat.as_strided((rows, c), (c, 1)))
         ctx.n_update = len(inner.saved_tensors)
         ctx.save_for_backward(*inner.saved_tensors, aux, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
         inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
         ctx.inner = inner
         ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
                     [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)], aux.stride())
-        return center_hat, aux_hat.as_strided(aux.shape, aux.stride(), 0), loss
+        return center_hat, aux_hat, loss
 
     @staticmethod
     def backward(ctx, g_center, g_aux, g_loss):
@@ -116,6 +120,7 @@ class TokenBlock(torch.autograd.Function):
             grad_w_z.addr_(grad_bias, b_q)
             grad_b_q = torch.mv(w_z.t(), grad_bias)
         grad_w_down = torch.cat([grad_w_z, grad_w_x], dim=1).view(wshapes[0])
-        return (grad_center, grad_x.as_strided(aux.shape, aux_strides, 0), grad_w_down, grad_bias if has_bdown else None, grad_w_q, grad_b_q,
-                grad_w_up.reshape(wshapes[2]), grad_b_up, grad_w_sd.reshape(wshapes[3]), grad_b_sd,
-                grad_w_su.reshape(wshapes[4]), grad_b_su, grad_gamma, None, None, None, None, None)
+        return (grad_center, grad_x.as_strided(aux.shape, aux_strides, 0), grad_w_down,
+                grad_bias if has_bdown else None, grad_w_q, grad_b_q, grad_w_up.reshape(wshapes[2]), grad_b_up,
+                grad_w_sd.reshape(wshapes[3]), grad_b_sd, grad_w_su.reshape(wshapes[4]), grad_b_su, grad_gamma,
+                None, None, None, None, None)

@@ -53,18 +53,19 @@ def _addmm_into(out: Tensor, bias: Tensor | None, w: Tensor, x: Tensor) -> None:
 
 
 
-def _outputs(center: Tensor, x: Tensor, rp: Tensor, keep: Tensor | None, coef: float) -> tuple[Tensor, Tensor]:
-    """``X^ = X + coef * keep * r^S``: the centers' maps in ``center``'s layout, the views' tokens."""
+def _outputs(center: Tensor, x: Tensor, rp: Tensor, keep: Tensor | None, coef: float,
+             out: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """``X^ = X + coef * keep * r^S``: the centers' maps in ``center``'s layout, the views' tokens (into ``out``)."""
     b, c, h, w = center.shape
     rows1 = b * h * w
     rp1 = rp[:rows1].view(b, h, w, c).permute(0, 3, 1, 2)  # the centers' rows as maps
     center_hat = torch.empty_like(center)
     if keep is None:
         torch.add(center, rp1, alpha=coef, out=center_hat)
-        return center_hat, torch.add(x, rp[rows1:], alpha=coef)
+        return center_hat, torch.add(x, rp[rows1:], alpha=coef, out=out)
     keep1 = keep[:rows1].view(b, h, w, c).permute(0, 3, 1, 2)
     torch.addcmul(center, rp1, keep1, value=coef, out=center_hat)
-    return center_hat, torch.addcmul(x, rp[rows1:], keep[rows1:], value=coef)
+    return center_hat, torch.addcmul(x, rp[rows1:], keep[rows1:], value=coef, out=out)
 
 
 def _output_grads(g_center: Tensor | None, g_aux: Tensor | None, rp: Tensor, keep: Tensor | None, bhwc: tuple,
@@ -105,24 +106,29 @@ class _Inner:
 
     Its ``saved_tensors`` are to be saved by that Function (so saved-tensor hooks and version checks
     see them) and handed back before :func:`update_backward`. Every input counts as needing its gradient.
+    ``aux_out``: the ``(rows, c)`` tokens the views' outputs are written into (a view of the caller's maps,
+    which it can then return as a tensor of its own), or None for a new tensor.
     """
 
     needs_input_grad = (True,) * 13
 
-    def __init__(self, fn: type[torch.autograd.Function]) -> None:
+    def __init__(self, fn: type[torch.autograd.Function], aux_out: Tensor | None = None) -> None:
         self.fn = fn
+        self.aux_out = aux_out
         self.saved_tensors: tuple = ()
 
     def save_for_backward(self, *tensors) -> None:
         self.saved_tensors = tensors
 
 
-def update_forward(center, x1, x, g, *args) -> tuple[Tensor, Tensor, Tensor | None, _Inner]:
+def update_forward(center, x1, x, g, *args,
+                   aux_out: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None, _Inner]:
     """The forward of :func:`update_function`'s form, outside autograd: ``(center_hat, aux_hat, loss, inner)``.
 
-    The arguments are those of :class:`SubspaceUpdate`; ``inner.saved_tensors`` are what its backward needs.
+    The arguments are those of :class:`SubspaceUpdate`, and ``aux_out`` that of :class:`_Inner`;
+    ``inner.saved_tensors`` are what its backward needs.
     """
-    inner = _Inner(update_function(x.shape[0], x.shape[1]))
+    inner = _Inner(update_function(x.shape[0], x.shape[1]), aux_out)
     return (*inner.fn.forward(inner, center, x1, x, g, *args), inner)
 
 
@@ -156,7 +162,7 @@ class SubspaceUpdate(torch.autograd.Function):
         keep, rate = dropout_keep_mask(rp.shape, p, rp.device) if p > 0 else (None, 1.0)
         coef = float(gamma) / rate
         b, _, h, w = center.shape
-        center_hat, aux_hat = _outputs(center, x, rp, keep, coef)
+        center_hat, aux_hat = _outputs(center, x, rp, keep, coef, getattr(ctx, "aux_out", None))
         loss = err = None
         if scale is not None:
             err = star - rp  # r* - r^S
@@ -215,7 +221,7 @@ class FactoredUpdate(torch.autograd.Function):
         keep, rate = dropout_keep_mask(rp.shape, p, rp.device) if p > 0 else (None, 1.0)
         coef = float(gamma) / rate
         b, _, h, w = center.shape
-        center_hat, aux_hat = _outputs(center, x, rp, keep, coef)
+        center_hat, aux_hat = _outputs(center, x, rp, keep, coef, getattr(ctx, "aux_out", None))
         loss = e1 = e = ete = f = etf = gram = gsum = None
         if scale is not None:
             e1 = torch.sub(x1, rp[:rows1], out=torch.empty_like(rp[:rows1]))  # r*_1 - r^S_1, contiguous
