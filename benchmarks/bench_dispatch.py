@@ -34,7 +34,7 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-import fopasm  # noqa: E402
+import fopasm
 
 LABEL = {"flat": "flat", "flat-cuda": "flat, CUDA steps", "blocked": "blocked", "auto": "auto (CPU)"}
 BUDGET = {"block forward": 25, "block forward + backward": 75, "model ratio": 1.10}  # issue #17's budget
