@@ -117,13 +117,19 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
     )
 
 
-def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], scale: float) -> Tensor:
-    """``(X - X_c) * scale`` in one pass, ``(b*a*n, c)`` row-major whatever the layout of ``x1`` (a transposed
-    view at b = 1): ``x1`` ``(b*n, c)`` and ``x`` ``(b*a*n, c)`` tokens, ``shape`` ``(b, a, n, c)``."""
+def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], scale: float) -> tuple[Tensor, Tensor]:
+    """``((X - X_c) * scale, -scale X_1)``, both row-major tokens, in one pass over the views and one over the centers.
+
+    ``x1``: the centers' ``(b, h, w, c)`` channels-last view of any strides (of NCHW maps too) or their
+    ``(b*n, c)`` tokens; ``x``: ``(b*a*n, c)`` tokens; ``shape``: ``(b, a, n, c)``. The pass that reads ``x1``
+    in its layout writes the scaled centers' tokens ``(b*n, c)``, which what else needs them may read.
+    """
     b, a, n, c = shape
+    xs = x.new_empty(b * n, c)
+    torch.mul(x1.reshape(b, n, c), -scale, out=xs.view(b, n, c))
     s = x.new_empty(b * a * n, c)
-    torch.add(x1.reshape(b, 1, n, c) * -scale, x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
-    return s
+    torch.add(xs.view(b, 1, n, c), x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
+    return s, xs
 
 
 def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int],
@@ -137,15 +143,10 @@ def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int],
       (``Phi - mean_c X = tau logsumexp_c S - mean_c X_c``; the caller scales by ``tau ln 2`` in its GEMM);
     - ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at ``2^-64``, and its row
       sums ``(rows,)``: the softmax over the channels is ``E / sum_c E``;
-    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b*n, c)`` row-major, scaled: the one pass that
-      reads ``x1`` in its layout writes them, and what else needs the centers' tokens may read them there.
+    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b*n, c)`` row-major, scaled (:func:`scaled_diff`).
     """
     b, a, n, c = shape
-    scale = _LOG2E / tau
-    xs = x.new_empty(b * n, c)
-    torch.mul(x1.reshape(b, n, c), -scale, out=xs.view(b, n, c))
-    s = x.new_empty(b * a * n, c)  # log2(e) S
-    torch.add(xs.view(b, 1, n, c), x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
+    s, xs = scaled_diff(x1, x, shape, _LOG2E / tau)  # log2(e) S
     m = s.amax(-1, keepdim=True)
     e = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_()
     total = e.sum(-1)
@@ -190,8 +191,8 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
         phi, alpha, x1_scale = q.view(1, rows), tau * _LN2, -tau * _LN2
         w_x = torch.add(w_x, w_phi, alpha=1.0 / c)
     else:  # S = (X - X_c) / tau in one pass, then the pools from it
-        x1, x1_scale = x1.reshape(rows1, c), 1.0  # (rows1, c), a copy if NCHW
-        s = scaled_diff(x1, x, (b, a, n, c), 1.0 / tau)
+        s, x1 = scaled_diff(x1, x, (b, a, n, c), 1.0 / tau)  # x1: the centers' tokens times -1 / tau
+        x1_scale = -tau
         mean = s.mean(-1, keepdim=True)
         if not mk.lse_pool:
             phi = mean
