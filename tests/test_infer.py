@@ -93,6 +93,46 @@ def test_inference_form_takes_centers_in_any_layout(infer_calls, layout, options
         assert same_layout(got.center, center)
 
 
+@pytest.mark.parametrize("layout", ["nchw", "nhwc", "nchw-slice", "nchw-expanded"])
+@pytest.mark.parametrize("options", [{}, {"regularization": False}, {"merge": "cat"}, {"bias": False}])
+@pytest.mark.parametrize("need_loss", [True, False])
+def test_inplace_writes_the_same_views_into_the_inputs(infer_calls, layout, options, need_loss):
+    """``inplace=True``: the views of ``inplace=False`` in the inputs' memory (the centers only when no loss
+    reads them and they are dense; a broadcast or sliced center is left alone)."""
+    block = randomize(FoPASM(6, dtype=torch.float64, gamma_init=0.3, **options), 7).eval()
+    wide = randn(4, 2, 6, 4, 7)
+    center = {"nchw": wide[..., :5].contiguous(), "nhwc": nhwc(wide[..., :5]), "nchw-slice": wide[..., :5],
+              "nchw-expanded": wide[:1, :, :, :5].expand(2, -1, -1, -1)}[layout]
+    aux = nhwc(randn(5, 2, 3, 6, 4, 5))
+    with torch.no_grad(), fopasm.impl("flat"):
+        want = block(center, aux, need_loss=need_loss)
+        center_in, aux_in = center.clone(), aux.clone()
+        got = block(center, aux, need_loss=need_loss, inplace=True)
+    assert len(infer_calls) == 2
+    for g, wnt in zip(got, want):
+        assert (g is None and wnt is None) or torch.equal(g, wnt)
+    assert got.aux.data_ptr() == aux.data_ptr() and torch.equal(aux, want.aux)
+    writes_center = layout in ("nchw", "nhwc") and not (need_loss and block.reg is not None)
+    assert (got.center.data_ptr() == center.data_ptr()) == writes_center
+    assert torch.equal(center, want.center if writes_center else center_in)
+    assert not torch.equal(aux_in, aux)  # gamma 0.3: the views changed
+
+
+@pytest.mark.parametrize("mode", ["grad", "blocked", "nchw-views"])
+def test_inplace_leaves_the_inputs_alone_outside_the_inference_form(mode):
+    """With autograd, on the blocked path or with NCHW views, ``inplace=True`` changes nothing."""
+    block = randomize(FoPASM(6, gamma_init=0.3), 8).eval()
+    center, aux = randn(6, 2, 6, 4, 5).float(), randn(7, 2, 3, 6, 4, 5).float()
+    aux = aux if mode == "nchw-views" else nhwc(aux)
+    center_in, aux_in = center.clone(), aux.clone()
+    with torch.set_grad_enabled(mode == "grad"), fopasm.impl("blocked" if mode == "blocked" else "flat"):
+        want = block(center_in, aux_in, need_loss=False)
+        got = block(center, aux, need_loss=False, inplace=True)
+    assert torch.equal(center, center_in) and torch.equal(aux, aux_in)
+    torch.testing.assert_close(got.center, want.center, rtol=0, atol=0)
+    torch.testing.assert_close(got.aux, want.aux, rtol=0, atol=0)
+
+
 def test_exponents_far_below_the_maximum_stay_exact(infer_calls):
     """View differences 100x tau apart (exp underflows below the floor): the log-sum-exp equals float64's."""
     block = randomize(FoPASM(16), 0).eval()
@@ -156,8 +196,11 @@ def test_inference_form_inside_lfx_equals_the_autograd_path():
     for block in model.fopasm.values():
         torch.nn.init.constant_(block.subspace.gamma, 0.5)
     views = torch.randn(2, 5, 3, 64, 64)
-    with torch.no_grad():
-        got = model(views)
+    views_in = views.clone()
+    with torch.no_grad():  # the blocks write their views into LFX's own maps (inplace=True)
+        got, got_infer = model(views), model(views, need_loss=False)
     want = model(views)
+    assert torch.equal(views, views_in)  # never into the caller's views
     torch.testing.assert_close(got.logits, want.logits.detach(), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got_infer.logits, want.logits.detach(), rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(got.reg_loss, want.reg_loss.detach(), rtol=1e-4, atol=1e-6)

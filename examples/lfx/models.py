@@ -262,7 +262,8 @@ class LFX(nn.Module):
             if block is not None:
                 if self._markers is not None and block.marker is not None:
                     self._markers[k] = block.marker.angular_marker(center, aux_k)
-                center, aux_k, stage_loss = block(center, aux_k, need_loss=need_loss)
+                # center and aux_k are this forward's own maps: the block may write its views into them
+                center, aux_k, stage_loss = block(center, aux_k, need_loss=need_loss, inplace=True)
                 if need_loss:
                     reg_loss = reg_loss + stage_loss
             if self.hub is not None:

@@ -168,11 +168,14 @@ def _affine(w: Tensor, v: Tensor | None, b: Tensor | None) -> Tensor | None:
     return torch.mv(w, v) if b is None else torch.addmv(b, w, v)
 
 
-def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
+def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
+                inplace: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
     """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` for which :func:`wants_infer` holds.
 
     ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
-    computed). Call it with gradients off.
+    computed). ``inplace``: ``aux_hat`` is written into ``aux`` and, when no loss is computed (the loss
+    reads the centers) and the centers are dense (not broadcast or sliced), ``center_hat`` into ``center``.
+    Call it with gradients off.
     """
     mk, sub = block._modules["marker"], block._modules["subspace"]
     mk_mods, sub_mods = mk._modules, sub._modules
@@ -212,7 +215,10 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
     gamma = float(sub._parameters["gamma"])
     # the constant gamma (W_up^S beta + b_up^S) is added to X as the GEMM's accumulator is made
     const = _affine(w_su, beta, b_su)
-    aux_hat = x.clone() if const is None else torch.add(x, const, alpha=gamma)
+    if inplace:
+        aux_hat = x if const is None else x.add_(const, alpha=gamma)
+    else:
+        aux_hat = x.clone() if const is None else torch.add(x, const, alpha=gamma)
     w_fold = None
     if w_sd.shape[0] < w_up.shape[1]:  # rank k below the hidden width: through z^T = M g^T, (k, rows)
         aux_hat.addmm_(torch.mm(mat, gt).t(), w_su.t(), alpha=gamma)
@@ -229,9 +235,11 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> t
     else:
         r1 = torch.mm(z1t.t(), w_su.t()) if b_su is None else torch.addmm(b_su, z1t.t(), w_su.t())  # (rows1, c)
         r1_maps = r1.view(b, hh, ww, c).permute(0, 3, 1, 2)
+    reg = block._modules.get("reg")
+    if inplace and (reg is None or not need_loss) and (center.is_contiguous() or channels_last(center)):
+        return center.add_(r1_maps, alpha=gamma), aux_hat, None  # a dense center: no element written twice
     center_hat = torch.empty_like(center)
     torch.add(center, r1_maps, alpha=gamma, out=center_hat)
-    reg = block._modules.get("reg")
     if reg is None or not need_loss:
         return center_hat, aux_hat, None
     scale = reg.weight / ((rows1 + rows) * c)

@@ -76,6 +76,13 @@ class FoPASM(nn.Module):
     compute the loss (as ``nn.MultiheadAttention``'s ``need_weights``): for inference, where nothing
     reads it. The views are the same either way.
 
+    ``forward(center, aux, inplace=True)`` lets the block write its outputs into the memory of
+    ``center`` and ``aux`` where it can (as ``nn.ReLU(inplace=True)``): the returned views may then be
+    the inputs, overwritten. Only the inference form on the CPU (no autograd) does so today; every
+    other path leaves the inputs alone. Pass it only for inputs nothing reads afterwards (a model's
+    own intermediate maps, as ``LFX.forward`` in the examples does) and that do not share memory with
+    each other; the values are the same either way.
+
     Example:
         >>> block = FoPASM(64)
         >>> out = block(torch.randn(2, 64, 16, 16), torch.randn(2, 4, 64, 16, 16))
@@ -131,7 +138,8 @@ class FoPASM(nn.Module):
         """The learnable residual scale gamma of the block."""
         return self.subspace.gamma
 
-    def forward(self, center: Tensor, aux: Tensor | None = None, *, need_loss: bool = True) -> FoPASMOutput:
+    def forward(self, center: Tensor, aux: Tensor | None = None, *, need_loss: bool = True,
+                inplace: bool = False) -> FoPASMOutput:
         if aux is None:
             aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
         check_views(center, aux, self.channels)
@@ -139,16 +147,16 @@ class FoPASM(nn.Module):
             # Keep only the inputs for backward and recompute the rest (dropout draws included).
             out = torch.utils.checkpoint.checkpoint(self._forward, center, aux, need_loss, use_reentrant=False)
             return FoPASMOutput(*out)
-        return self._forward(center, aux, need_loss)
+        return self._forward(center, aux, need_loss, inplace)
 
-    def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True) -> FoPASMOutput:
+    def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
         compiling = tracing()
         infer = _flat.CPU_STEPS and wants_infer(self, center, aux, compiling)
         blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
             use_blocked(aux.device.type, aux.numel(), compiling, self.training, inference=infer)
         if infer and not blocked:
-            # no autograd: in place, residuals factored
-            new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss)
+            # no autograd: residuals factored, outputs into the inputs' memory if allowed
+            new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss, inplace=inplace)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
             # whole tensors, few operators
