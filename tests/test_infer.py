@@ -118,16 +118,20 @@ def test_inplace_writes_the_same_views_into_the_inputs(infer_calls, layout, opti
     assert not torch.equal(aux_in, aux)  # gamma 0.3: the views changed
 
 
-@pytest.mark.parametrize("mode", ["grad", "blocked", "nchw-views"])
-def test_inplace_leaves_the_inputs_alone_outside_the_inference_form(mode):
-    """With autograd, on the blocked path or with NCHW views, ``inplace=True`` changes nothing."""
+@pytest.mark.parametrize("mode", ["grad", "blocked", "nchw-views", "inference-tensors"])
+def test_inplace_leaves_the_inputs_alone_outside_the_inference_form(infer_calls, mode):
+    """With autograd, on the blocked path, with NCHW views, or for tensors made in ``torch.inference_mode``
+    and passed outside it (PyTorch forbids writing them there), ``inplace=True`` changes nothing."""
     block = randomize(FoPASM(6, gamma_init=0.3), 8).eval()
-    center, aux = randn(6, 2, 6, 4, 5).float(), randn(7, 2, 3, 6, 4, 5).float()
-    aux = aux if mode == "nchw-views" else nhwc(aux)
+    with torch.inference_mode(mode == "inference-tensors"):
+        center, aux = randn(6, 2, 6, 4, 5).float(), randn(7, 2, 3, 6, 4, 5).float()
+        aux = aux if mode == "nchw-views" else nhwc(aux)
+    assert center.is_inference() == (mode == "inference-tensors")
     center_in, aux_in = center.clone(), aux.clone()
     with torch.set_grad_enabled(mode == "grad"), fopasm.impl("blocked" if mode == "blocked" else "flat"):
         want = block(center_in, aux_in, need_loss=False)
         got = block(center, aux, need_loss=False, inplace=True)
+    assert len(infer_calls) == (2 if mode == "inference-tensors" else 0)  # that one in the inference form
     assert torch.equal(center, center_in) and torch.equal(aux, aux_in)
     torch.testing.assert_close(got.center, want.center, rtol=0, atol=0)
     torch.testing.assert_close(got.aux, want.aux, rtol=0, atol=0)

@@ -179,6 +179,8 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     """
     mk, sub = block._modules["marker"], block._modules["subspace"]
     mk_mods, sub_mods = mk._modules, sub._modules
+    if inplace and not torch.is_inference_mode_enabled() and (aux.is_inference() or center.is_inference()):
+        inplace = False  # PyTorch forbids writing an inference_mode tensor outside inference_mode
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     rows1, rows = b * n, b * a * n

@@ -78,8 +78,9 @@ class FoPASM(nn.Module):
 
     ``forward(center, aux, inplace=True)`` lets the block write its outputs into the memory of
     ``center`` and ``aux`` where it can (as ``nn.ReLU(inplace=True)``): the returned views may then be
-    the inputs, overwritten. Only the inference form on the CPU (no autograd) does so today; every
-    other path leaves the inputs alone. Pass it only for inputs nothing reads afterwards (a model's
+    the inputs, overwritten. Only the inference form on the CPU (no autograd) does so today, and not
+    for tensors made in ``torch.inference_mode`` and passed outside it (PyTorch forbids writing those);
+    every other path leaves the inputs alone. Pass it only for inputs nothing reads afterwards (a model's
     own intermediate maps, as ``LFX.forward`` in the examples does) and that do not share memory with
     each other; the values are the same either way.
 
