@@ -271,3 +271,28 @@ def test_whole_block_function_outputs_can_be_changed_in_place(function_calls, fo
         center.grad = aux.grad = None
     assert len(function_calls.token_block) == 2
     assert_all_close(grads[0], grads[1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("impl", ["flat", "blocked"])
+@pytest.mark.parametrize("layout", ["nhwc", "nchw"])
+@pytest.mark.parametrize("form_name", sorted(FORMS))
+def test_a_training_step_frees_the_outputs(function_calls, form_name, layout, impl):
+    """Once a training step's outputs are dropped, nothing keeps them alive: no reference cycle through
+    autograd's graph (a Function's ``ctx`` holding a view of its own output is one: Python's gc cannot see
+    it, and every step would leak the views' maps, some 2 MiB a step in the main job)."""
+    import gc
+    import weakref
+
+    block = randomize(FoPASM(8, drop=0.1), 6).train()
+    center = randn(7, 2, 8, 3, 4).float().requires_grad_()
+    aux = randn(8, 2, 3, 8, 3, 4).float()
+    aux = (nhwc(aux) if layout == "nhwc" else aux).requires_grad_()
+    with fopasm.impl(impl), form(form_name):
+        out = block(center, aux)
+    (out.center.square().sum() + out.aux.square().sum() + out.reg_loss).backward()
+    refs = [weakref.ref(t) for t in out]
+    del out
+    gc.collect()
+    assert [r() is None for r in refs] == [True] * len(refs)
+    if impl == "flat" and layout == "nhwc":
+        assert len(function_calls.token_block) == 1

@@ -57,6 +57,26 @@ def test_forward_backward_reaches_every_part(task: str, classes: int, s: int) ->
     assert grad_ok(model.camera.patch_embed.proj.weight) and grad_ok(model.head.classifier.weight)
 
 
+def test_a_training_step_keeps_nothing_alive() -> None:
+    """After a training step of LFX (channels-last views, its blocks on the CPU's whole-block Function),
+    every block's outputs are freed: a step must not leak memory, however many steps a run takes."""
+    import gc
+    import weakref
+
+    torch.manual_seed(0)
+    model = build_lfx("seg", "b0", num_views=5, gamma_init=0.1).train()
+    refs = []
+    hooks = [blk.register_forward_hook(lambda m, a, out: refs.extend(weakref.ref(t) for t in out))
+             for blk in model.fopasm.values()]
+    out = model(views(h=32, w=32))
+    (out.logits.square().mean() + out.reg_loss).backward()
+    for h in hooks:
+        h.remove()
+    del out
+    gc.collect()
+    assert len(refs) == 12 and [r() for r in refs if r() is not None] == []
+
+
 def test_gamma_gets_gradient_at_init() -> None:
     model = build_lfx("seg", "b0", num_views=3)
     out = model(views(s=3, h=64, w=64))

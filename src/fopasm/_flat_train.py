@@ -76,7 +76,9 @@ class TokenBlock(torch.autograd.Function):
                                                     aux_out=aux_hat.as_strided((rows, c), (c, 1)))
         ctx.n_update = len(inner.saved_tensors)
         ctx.save_for_backward(*inner.saved_tensors, aux, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q)
-        inner.saved_tensors = ()  # saved above, where autograd's hooks and checks see them
+        # saved above, where autograd's hooks and checks see them; and the view of aux_hat dropped: held on ctx, it
+        # would close a cycle through autograd's graph (aux_hat -> this node -> ctx) that Python's gc cannot see
+        inner.saved_tensors, inner.aux_out = (), None
         ctx.inner = inner
         ctx.meta = (shape, tau, approximate, b_down is not None, bias is not None,
                     [t.shape for t in (w_down, w_q, w_up, w_sd, w_su)], aux.stride())
