@@ -120,6 +120,27 @@ def test_gradients_reach_adapters_and_round_trip(name: str, aux_path: str, tmp_p
     assert all(torch.equal(x, y) for x, y in zip(a.center + a.aux, b.center + b.aux))
 
 
+@pytest.mark.parametrize("name", ["timm-swin", "tv-resnet18"])
+def test_a_training_step_keeps_nothing_alive(name: str) -> None:
+    """A wrapped backbone's training step frees its blocks' outputs once dropped (a reference cycle through
+    autograd's graph would leak them every step): a backbone with NHWC stage maps (timm's Swin) and one with
+    NCHW maps."""
+    import gc
+    import weakref
+
+    model = wrap(BACKBONES[name][0](), num_views=3).train()
+    refs = []
+    hooks = [blk.register_forward_hook(lambda m, a, out: refs.extend(weakref.ref(t) for t in out))
+             for blk in model.adapters.blocks.values()]
+    out = model(views())
+    (sum(f.square().mean() for f in out.center) + out.reg_loss).backward()
+    for h in hooks:
+        h.remove()
+    del out
+    gc.collect()
+    assert len(refs) == 12 and [r() for r in refs if r() is not None] == []
+
+
 @pytest.mark.parametrize("name", ["tv-resnet18", "timm-swin"])
 def test_unwrap_restores_the_backbone(name: str) -> None:
     backbone = BACKBONES[name][0]().eval()
