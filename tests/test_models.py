@@ -57,14 +57,16 @@ def test_forward_backward_reaches_every_part(task: str, classes: int, s: int) ->
     assert grad_ok(model.camera.patch_embed.proj.weight) and grad_ok(model.head.classifier.weight)
 
 
-def test_a_training_step_keeps_nothing_alive() -> None:
-    """After a training step of LFX (channels-last views, its blocks on the CPU's whole-block Function),
-    every block's outputs are freed: a step must not leak memory, however many steps a run takes."""
+@pytest.mark.parametrize("checkpoint", [False, True])
+def test_a_training_step_keeps_nothing_alive(checkpoint: bool) -> None:
+    """After a training step of LFX (channels-last views, its blocks on the CPU's whole-block Function;
+    with ``checkpoint`` recomputed in backward), every block's outputs are freed: a step must not leak
+    memory, however many steps a run takes."""
     import gc
     import weakref
 
     torch.manual_seed(0)
-    model = build_lfx("seg", "b0", num_views=5, gamma_init=0.1).train()
+    model = build_lfx("seg", "b0", num_views=5, gamma_init=0.1, checkpoint=checkpoint).train()
     refs = []
     hooks = [blk.register_forward_hook(lambda m, a, out: refs.extend(weakref.ref(t) for t in out))
              for blk in model.fopasm.values()]
