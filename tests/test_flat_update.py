@@ -279,7 +279,7 @@ def test_whole_block_function_outputs_can_be_changed_in_place(function_calls, fo
 def test_a_training_step_frees_the_outputs(function_calls, form_name, layout, impl):
     """Once a training step's outputs are dropped, nothing keeps them alive: no reference cycle through
     autograd's graph (a Function's ``ctx`` holding a view of its own output is one: Python's gc cannot see
-    it, and every step would leak the views' maps, some 2 MiB a step in the main job)."""
+    it, and every step would leak the views' maps, some 7 MiB a step inside the main job's LFX-B0)."""
     import gc
     import weakref
 
