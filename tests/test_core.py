@@ -483,13 +483,17 @@ def test_reg_loss_dtype_does_not_depend_on_the_switch(dtype):
     assert on.dtype == off.dtype
 
 
-def test_checkpointed_block_gives_the_same_outputs_and_gradients():
+@pytest.mark.parametrize("path", ["auto", "flat", "blocked"])
+def test_checkpointed_block_gives_the_same_outputs_and_gradients(path):
+    """Also with the path forced by ``fopasm.impl``: backward, which recomputes the block, runs outside
+    the ``with`` and must take the forward's path (else a different number of tensors is saved)."""
     x, y = torch.randn(2, 16, 5, 6), torch.randn(2, 3, 16, 5, 6)
     grads = []
     for checkpoint in (False, True):
         block = randomize(FoPASM(16, checkpoint=checkpoint), 4).train()
         torch.manual_seed(0)  # the same dropout draws; checkpoint replays them in backward
-        out = block(x, y)
+        with fopasm.impl(path):
+            out = block(x, y)
         (out.center.sum() + out.aux.square().sum() + out.reg_loss).backward()
         grads.append([out.center.detach(), out.aux.detach()] + [p.grad for p in block.parameters()])
     for a, b in zip(*grads):

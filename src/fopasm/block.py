@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from . import _flat
 from ._flat import flat_block
-from ._impl import use_blocked
+from ._impl import get_impl, impl, use_blocked
 from ._infer import infer_block, wants_infer
 from ._ops import tracing
 from ._update import InputFromOutput
@@ -145,10 +145,20 @@ class FoPASM(nn.Module):
             aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
         check_views(center, aux, self.channels)
         if self.checkpoint and torch.is_grad_enabled():
-            # Keep only the inputs for backward and recompute the rest (dropout draws included).
-            out = torch.utils.checkpoint.checkpoint(self._forward, center, aux, need_loss, use_reentrant=False)
+            # Keep only the inputs for backward and recompute the rest (dropout draws included), on the path
+            # this call takes: backward runs outside a `with fopasm.impl(...)` that forced it (compiled, the
+            # path is the flat one either way)
+            if tracing():
+                out = torch.utils.checkpoint.checkpoint(self._forward, center, aux, need_loss, use_reentrant=False)
+            else:
+                out = torch.utils.checkpoint.checkpoint(self._forward_on, get_impl(), center, aux, need_loss,
+                                                        use_reentrant=False)
             return FoPASMOutput(*out)
         return self._forward(center, aux, need_loss, inplace)
+
+    def _forward_on(self, path: str, center: Tensor, aux: Tensor, need_loss: bool) -> FoPASMOutput:
+        with impl(path):
+            return self._forward(center, aux, need_loss)
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
         compiling = tracing()
