@@ -527,3 +527,28 @@ def _large_maps_blocked(c, h, w, channels_last):
     assert abs(1 - kept.double().mean().item() - 0.3) < 0.01
     rate = 1 - round(0.3 * 65536) / 65536
     torch.testing.assert_close((out.aux - aux)[kept], (ref.aux - aux)[kept] / rate)
+
+
+@pytest.mark.parametrize("options", [
+    {}, {"merge": "cat"}, {"mean_pool": False}, {"lse_pool": False}, {"marker": False}, {"manifold": False},
+    {"regularization": False}, {"marker_lowpass": 3}, {"residual_lowpass": 3}, {"bias": False},
+    {"checkpoint": True}, {"act_layer": torch.nn.ReLU},
+], ids=repr)
+def test_a_training_step_frees_its_outputs_on_every_path(options):
+    """Every ablation switch, on every path, NCHW and NHWC views: once a training step's outputs are dropped
+    nothing keeps them alive (a reference cycle through autograd's graph would leak them each step)."""
+    import gc
+    import weakref
+
+    for nhwc in (False, True):
+        block = FoPASM(8, gamma_init=0.2, **options).train()
+        center = torch.randn(2, 8, 5, 6, requires_grad=True)
+        aux = torch.randn(2, 3, 5, 6, 8).permute(0, 1, 4, 2, 3) if nhwc else torch.randn(2, 3, 8, 5, 6)
+        aux = aux.detach().requires_grad_()
+        out = block(center, aux)
+        loss = out.center.square().sum() + out.aux.square().sum()
+        (loss if out.reg_loss is None else loss + out.reg_loss).backward()
+        refs = [weakref.ref(t) for t in out if t is not None and t is not center and t is not aux]
+        del out, loss
+        gc.collect()
+        assert refs and [r() for r in refs if r() is not None] == [], nhwc
