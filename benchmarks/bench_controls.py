@@ -76,6 +76,7 @@ def main() -> None:
     base = times["cmnext"]["all"]
     ratios = {name: per_round_summary(a / b for a, b in zip(times[name]["all"], base)) for name in MODELS if name != "cmnext"}
     blocks = per_round_summary((a - b) / c for a, b, c in zip(times["lfx"]["all"], times["lfx_without_blocks"]["all"], base))
+    mach = machine(args.threads)
     title = f"LFX-{args.variant.upper()} vs CMNeXt-{args.variant.upper()} and two controls"
     rows = [[name, f"{times[name]['median'] * 1e3:.1f}", "" if name == "cmnext" else percent_summary(ratios[name])]
             for name in MODELS]
@@ -86,9 +87,9 @@ def main() -> None:
         f"under no_grad, {args.threads} thread(s); medians of {args.repeats} rounds in rotation after {args.warmup} "
         f"warm-up rounds; per-round ratios to CMNeXt's run of the same round (median, range, 95% interval)."),
         markdown_table(["model", "forward (ms)", "per round vs CMNeXt"], rows),
-        f"Machine: `{machine(args.threads) | {'allocator': 'steady (glibc mallopt)' if steady else 'default'}}`",
+        f"Machine: `{mach | {'allocator': 'steady (glibc mallopt)' if steady else 'default'}}`",
     ])
-    data = {"args": vars(args), "machine": machine(args.threads), "times": times, "ratios": ratios,
+    data = {"args": vars(args), "machine": mach, "times": times, "ratios": ratios,
             "blocks_share": blocks, "steady_allocator": steady}
     print(md)
     print(write_results(args.name, md, data))
