@@ -1,4 +1,5 @@
-"""FoP-ASM on a GPU: the reference equality in fp32, bf16/fp16 autocast, the flat path chosen, compile parity.
+"""FoP-ASM on a GPU: the reference equality in fp32, bf16/fp16 autocast, the flat path chosen, compile parity,
+second derivatives.
 
 Run on a machine with CUDA: ``pytest -m cuda``. Without CUDA every test here is skipped.
 ``FOPASM_CUDA_TESTS_DEVICE=cpu`` runs them on the CPU instead, to check the tests' own code on a
@@ -84,6 +85,22 @@ def test_block_equals_per_view_reference_in_fp32(shape):
     assert_all_close(got, want, scaled=1e-5)
     assert_all_close(cpu(got_grads[:2]), want_grads[:2], scaled=1e-5)
     assert_param_grads_close(block, center, aux, want, cpu(got_grads), want_grads)  # sums over pixels
+
+
+def test_second_derivatives_on_the_device_equal_the_reference():
+    """A gradient of a gradient (``create_graph=True``) through the block on the device, float64: the path the
+    device takes by default is standard operators (on the CPU that is ``fopasm.impl("autograd")``)."""
+    from test_double_backward import inputs, second_order
+
+    block = randomize(FoPASM(6, drop=0.0, dtype=torch.float64), 3).train()
+    center, aux = inputs(True)  # NHWC views, as LFX's hub hands them over
+    want = second_order(lambda c, a: naive_block(block, c, a), block, center, aux)
+    moved = copy.deepcopy(block).to(DEVICE)
+    c, a = (t.detach().to(DEVICE).requires_grad_() for t in (center, aux))
+    with fopasm.impl("autograd") if DEVICE.type == "cpu" else nullcontext():
+        got = second_order(lambda c, a: tuple(moved(c, a)), moved, c, a)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g.cpu(), w, rtol=1e-7, atol=1e-9 * (1 + w.abs().max().item()))
 
 
 # Tolerances against the fp32 block, relative to each tensor's largest entry. Autocast rounds the GEMMs'

@@ -46,7 +46,7 @@ def test_impl_nests_and_the_environment_variable_is_read(monkeypatch):
     monkeypatch.setenv("FOPASM_IMPL", "blocked")
     assert fopasm.get_impl() == "blocked"
     monkeypatch.setenv("FOPASM_IMPL", "fast")
-    with pytest.raises(FoPASMError, match="FOPASM_IMPL must be one of 'auto', 'flat', 'blocked', got 'fast'"):
+    with pytest.raises(FoPASMError, match="FOPASM_IMPL must be one of 'auto', 'flat', 'blocked', 'autograd', got 'fast'"):
         fopasm.get_impl()
     with pytest.raises(FoPASMError, match="impl must be one of"), fopasm.impl("Flat"):
         pass

@@ -53,6 +53,7 @@ from torch import Tensor
 from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
 from ._infer import _affine, channels_last, conv_params
+from ._once import first_order
 from ._ops import _EXP_FLOOR, like_layout, tracing
 from ._update import dropout_keep_mask
 from .functional import avg_lowpass
@@ -217,6 +218,7 @@ class _MaskedUpdate(torch.autograd.Function):
         return torch.addcmul(views, r, keep, value=coef)
 
     @staticmethod
+    @first_order
     def backward(ctx, grad):
         r, keep = ctx.saved_tensors
         masked = keep * grad  # in the layout of keep, which is that of r (keep first: its strides decide)
@@ -253,17 +255,19 @@ def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
     return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
 
 
-def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
+def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
+               standard: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
     """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` with its marker on, on whole tensors.
 
     ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
-    computed).
+    computed). ``standard``: every device's steps on the CPU too (``fopasm.impl("autograd")``): no fused
+    Functions, so the gradients differentiate again.
     """
     # submodules and parameters from the modules' dicts (nn.Module.__getattr__ costs ~2 us a read here)
     mk, sub = block._modules["marker"], block._modules["subspace"]
     b, a, c, hh, ww = aux.shape
     n = hh * ww
-    cpu = CPU_STEPS and aux.device.type == "cpu" and not tracing()
+    cpu = CPU_STEPS and not standard and aux.device.type == "cpu" and not tracing()
     p = sub._modules["drop"].p if sub.training else 0.0
     reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)

@@ -26,6 +26,7 @@ from torch import nn
 
 from ._flat_update import update_backward, update_forward
 from ._infer import _LN2, _affine, channels_last, lse_offset
+from ._once import first_order
 
 __all__ = ["TokenBlock", "token_block_applies"]
 
@@ -85,6 +86,7 @@ class TokenBlock(torch.autograd.Function):
         return center_hat, aux_hat, loss
 
     @staticmethod
+    @first_order
     def backward(ctx, g_center, g_aux, g_loss):
         saved, inner = ctx.saved_tensors, ctx.inner
         inner.saved_tensors, (aux, e, total, q, ht, w_z, w_xp, wq, w_phi, b_q) = saved[:ctx.n_update], saved[ctx.n_update:]

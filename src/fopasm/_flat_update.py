@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from ._infer import _affine
+from ._once import first_order
 from ._update import dropout_keep_mask
 from .subspace import _bias_error
 
@@ -173,6 +174,7 @@ class SubspaceUpdate(torch.autograd.Function):
         return center_hat, aux_hat, loss
 
     @staticmethod
+    @first_order
     def backward(ctx, g_center, g_aux, g_loss):
         g, w_up, w_sd, w_su, star, zt, rp, keep, err = ctx.saved_tensors
         rows1, coef, rate, scale, has_bup, has_bsd, has_bsu, (b, h, w, c) = ctx.meta
@@ -241,6 +243,7 @@ class FactoredUpdate(torch.autograd.Function):
         return center_hat, aux_hat, loss
 
     @staticmethod
+    @first_order
     def backward(ctx, g_center, g_aux, g_loss):
         x1, g, w_up, b_up, w_sd, w_su, mat, beta, zt, rp, keep, e1, e, ete, f, etf, gram, gsum = ctx.saved_tensors
         rows1, coef, rate, scale, has_bsd, has_bsu, (b, h, w, c) = ctx.meta

@@ -1,6 +1,6 @@
 """Which execution path the FoP-ASM block takes: ``flat`` (whole tensors) or ``blocked`` (pixel blocks).
 
-Both compute the same equations (and pass the same tests against the per-view reference). They
+All compute the same equations (and pass the same tests against the per-view reference). They
 differ in how they walk memory:
 
 - ``blocked`` runs the block's chains of element-wise passes on L2-sized pixel blocks, so all but the
@@ -19,6 +19,13 @@ measured side by side). A CPU call without gradients on NHWC views (what LFX's i
 flat path's inference form, :mod:`fopasm._infer`, which factors the residuals too and works in place: up
 to 2^19 elements it is faster than the blocked path. ``FOPASM_IMPL=auto|flat|blocked`` in the
 environment, or :func:`impl` in code, forces one (``flat`` includes the inference form).
+
+``autograd`` is the flat path as CUDA runs it, on every device: standard operators only, none of the
+CPU's fused ``autograd.Function`` kernels. Those compute first-order gradients, and differentiating their
+gradients again (a backward with ``create_graph=True`` followed by another through its result: gradient
+penalties, Hessian-vector products) raises a :class:`~fopasm.FoPASMError` that points here; under
+``autograd`` the block differentiates to any order, and ``torch.func`` transforms apply. On the CPU it is
+slower than ``auto``.
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ from ._errors import FoPASMError
 
 __all__ = ["get_impl", "impl"]
 
-IMPLS = ("auto", "flat", "blocked")
+IMPLS = ("auto", "flat", "blocked", "autograd")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
 BLOCKED_MIN_ELEMENTS_TRAIN = 1 << 19  # the same for a block in training mode
 BLOCKED_MIN_ELEMENTS_INFER = 1 << 19  # the same for a call that takes the inference form (no grad, CPU)
@@ -53,7 +60,8 @@ def get_impl() -> str:
 
 @contextlib.contextmanager
 def impl(name: str) -> Iterator[None]:
-    """Force the FoP-ASM blocks' execution path within a ``with`` block: ``"auto"``, ``"flat"`` or ``"blocked"``.
+    """Force the FoP-ASM blocks' execution path within a ``with`` block: ``"auto"``, ``"flat"``, ``"blocked"``
+    or ``"autograd"`` (standard operators only, differentiable to any order).
 
     Example:
         >>> import torch, fopasm
@@ -66,6 +74,11 @@ def impl(name: str) -> Iterator[None]:
         yield
     finally:
         _forced.pop()
+
+
+def standard_ops() -> bool:
+    """Whether the blocks run standard operators only (``autograd``): no fused Functions, any-order gradients."""
+    return get_impl() == "autograd"
 
 
 def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False,

@@ -24,6 +24,8 @@ import math
 import torch
 from torch import Tensor
 
+from ._once import first_order
+
 __all__ = [
     "ChannelPool", "MarkerHidden", "channels_last", "like_layout", "narrow_weight_grad", "over_views", "proj",
     "proj_add_", "tracing",
@@ -252,6 +254,7 @@ class ChannelPool(torch.autograd.Function):
         return torch.cat(pools, dim=-2)
 
     @staticmethod
+    @first_order
     def backward(ctx, grad):
         x, x1, lse = ctx.saved_tensors
         grad_a = grad[..., :1, :] if ctx.mean_pool else None
@@ -293,6 +296,7 @@ class MarkerHidden(torch.autograd.Function):
         return h
 
     @staticmethod
+    @first_order
     def backward(ctx, grad_h):
         x, x1, w_x, w_phi, phi, lse = ctx.saved_tensors
         need_x, need_x1, need_w = ctx.needs_input_grad[:3]

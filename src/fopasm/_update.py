@@ -17,6 +17,7 @@ import math
 import torch
 from torch import Tensor
 
+from ._once import first_order
 from ._ops import _pixel_blocks, channels_last, narrow_weight_grad, proj, tracing
 
 __all__ = ["AffineUpdate", "InputFromOutput", "SquaredError", "dropout_keep_mask"]
@@ -94,6 +95,7 @@ class AffineUpdate(torch.autograd.Function):
         return out
 
     @staticmethod
+    @first_order
     def backward(ctx, grad):
         z1, w1, gamma, keep, x_hat = ctx.saved_tensors
         coef = gamma / ctx.rate
@@ -187,7 +189,7 @@ class _After(torch.autograd.Function):
         return t.clone()
 
     @staticmethod
-    def backward(ctx, grad):
+    def backward(ctx, grad):  # the identity: differentiable to any order, no first_order guard
         return grad, None
 
 
@@ -226,6 +228,7 @@ class SquaredError(torch.autograd.Function):
         return torch.dot(e.flatten(), e.flatten())
 
     @staticmethod
+    @first_order
     def backward(ctx, grad):
         x, z, w, bias = ctx.saved_tensors
         e = _residual(x, z, w, bias).mul_(2 * grad)

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from . import _flat
 from ._flat import flat_block
-from ._impl import get_impl, impl, use_blocked
+from ._impl import get_impl, impl, standard_ops, use_blocked
 from ._infer import infer_block, wants_infer
 from ._ops import tracing
 from ._update import InputFromOutput
@@ -162,7 +162,8 @@ class FoPASM(nn.Module):
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
         compiling = tracing()
-        infer = _flat.CPU_STEPS and wants_infer(self, center, aux, compiling)
+        standard = standard_ops()  # fopasm.impl("autograd"): none of the CPU's fused Functions
+        infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
         blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
             use_blocked(aux.device.type, aux.numel(), compiling, self.training, inference=infer)
         if infer and not blocked:
@@ -171,7 +172,7 @@ class FoPASM(nn.Module):
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
             # whole tensors, few operators
-            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss)
+            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss, standard=standard)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
         if self.marker is not None and self.subspace.lowpass <= 1:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.

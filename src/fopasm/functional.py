@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._errors import FoPASMError
+from ._impl import standard_ops
 from ._ops import ChannelPool
 
 __all__ = ["angular_marker", "avg_lowpass", "check_kernel", "check_views", "subspace_loss"]
@@ -113,6 +114,16 @@ def angular_marker(
     if not (mean_pool or lse_pool):
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
+    if standard_ops():  # fopasm.impl("autograd"): standard operators, differentiable to any order
+        d = avg_lowpass(aux - center.unsqueeze(1), lowpass)
+        lse = None
+        if lse_pool:  # in float32 for float16 maps, whose D / tau overflows for |D| > 4.6e3
+            wide = d.float() if d.dtype == torch.float16 else d
+            lse = (torch.logsumexp(wide * (1.0 / tau), dim=2, keepdim=True) * tau).to(d.dtype)
+        mean = d.mean(dim=2, keepdim=True) if mean_pool else None
+        if mean is None or lse is None:
+            return lse if mean is None else mean
+        return mean + lse if merge == "add" else torch.cat([mean, lse], dim=2)
     if lowpass > 1:
         x, x1 = avg_lowpass(aux - center.unsqueeze(1), lowpass).flatten(-2), None
     else:  # D = X_s - X_c is formed inside the pooling and never kept for backward

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from ._errors import FoPASMError
+from ._impl import standard_ops
 from ._ops import MarkerHidden, proj
 from ._update import InputFromOutput
 from .functional import angular_marker, check_kernel, check_views
@@ -134,7 +135,8 @@ class FoPMarker(nn.Module):
         check_views(center, aux, self.channels)
         w_x, w_phi, bias = self._folded_weights()
         x, x1 = aux.flatten(-2), center.flatten(-2)
-        if self.lowpass > 1:  # the low-pass acts on D itself: pool the materialised D
+        if self.lowpass > 1 or standard_ops():  # the low-pass acts on D itself (or standard operators are
+            # asked for, fopasm.impl("autograd")): pool the materialised D
             phi = self.angular_marker(center, aux).flatten(-2)
             h = proj(w_x, x) + proj(w_phi, phi)
             h = h if bias is None else h + bias[:, None]
