@@ -459,6 +459,24 @@ def test_center_only_and_none_aux():
     assert a.aux.shape == (2, 0, 8, 4, 4) and torch.equal(a.center, b.center)
 
 
+@pytest.mark.parametrize("train", [True, False], ids=["train", "eval"])
+@pytest.mark.parametrize("layout", ["NCHW", "NHWC"])
+@pytest.mark.parametrize("options", [{}, {"checkpoint": True}, {"marker": False}, {"merge": "cat"}])
+def test_an_empty_batch_gives_empty_outputs_and_a_zero_loss(options, layout, train):
+    """Batch 0 (as convolutions take it): the shapes back, a loss of 0 (``subspace_loss`` of no pixels), and
+    a backward; it raised ZeroDivisionError on the flat path and gave a NaN loss on the blocked one."""
+    block = randomize(FoPASM(8, **options), 0).train(train)
+    center, aux = torch.randn(0, 8, 4, 5), torch.randn(0, 3, 8, 4, 5)
+    aux = (aux.movedim(-3, -1).contiguous().movedim(-1, -3) if layout == "NHWC" else aux).requires_grad_()
+    center.requires_grad_()
+    out = block(center, aux)
+    assert out.center.shape == center.shape and out.aux.shape == aux.shape and out.reg_loss.item() == 0.0
+    (out.center.sum() + out.aux.sum() + out.reg_loss).backward()
+    assert center.grad.shape == center.shape and aux.grad.shape == aux.shape
+    with torch.no_grad():
+        assert block(center, aux, need_loss=False).reg_loss is None
+
+
 def test_ablations_run_and_low_pass_keeps_shape():
     x, y = torch.randn(1, 16, 5, 6), torch.randn(1, 3, 16, 5, 6)
     for kw in [dict(marker=False), dict(manifold=False), dict(mean_pool=False), dict(lse_pool=False),

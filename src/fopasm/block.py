@@ -144,6 +144,8 @@ class FoPASM(nn.Module):
         if aux is None:
             aux = center.new_zeros((center.shape[0], 0, *center.shape[1:]))
         check_views(center, aux, self.channels)
+        if center.numel() == 0:  # an empty batch: nothing to update, and the loss of no pixels is 0 (as subspace_loss's)
+            return FoPASMOutput(center, aux, self._loss(center, None, need_loss))
         if self.checkpoint and torch.is_grad_enabled():
             # Keep only the inputs for backward and recompute the rest (dropout draws included), on the path
             # this call takes: backward runs outside a `with fopasm.impl(...)` that forced it (compiled, the
