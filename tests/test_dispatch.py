@@ -52,6 +52,35 @@ def test_impl_nests_and_the_environment_variable_is_read(monkeypatch):
         pass
 
 
+def test_impl_holds_in_its_own_thread():
+    """Two threads forcing different paths at once each see their own, inner and outer (a shared stack
+    let one thread's exit pop the other's choice)."""
+    import threading
+
+    barrier, seen = threading.Barrier(2), {}
+
+    def run(outer: str, inner: str) -> None:
+        with fopasm.impl(outer):
+            barrier.wait()
+            with fopasm.impl(inner):
+                barrier.wait()
+                seen[outer, "inner"] = fopasm.get_impl()
+                barrier.wait()
+            barrier.wait()  # the other thread's inner `with` has exited too
+            seen[outer, "outer"] = fopasm.get_impl()
+
+    threads = [threading.Thread(target=run, args=args) for args in (("flat", "blocked"), ("blocked", "autograd"))]
+    with fopasm.impl("autograd"):
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert fopasm.get_impl() == "autograd"
+    assert seen == {("flat", "inner"): "blocked", ("flat", "outer"): "flat",
+                    ("blocked", "inner"): "autograd", ("blocked", "outer"): "blocked"}
+    assert fopasm.get_impl() == "auto"
+
+
 def test_the_environment_variable_chooses_the_path_in_a_new_process():
     """``FOPASM_IMPL=blocked`` runs the blocked Functions on a small map (which auto runs flat)."""
     code = ("import torch, fopasm, fopasm._ops as ops\n"

@@ -31,6 +31,7 @@ slower than ``auto``.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
 from collections.abc import Iterator
 
@@ -42,7 +43,8 @@ IMPLS = ("auto", "flat", "blocked", "autograd")
 BLOCKED_MIN_ELEMENTS = 1 << 17  # aux tensors above this many elements take the blocked path on the CPU
 BLOCKED_MIN_ELEMENTS_TRAIN = 1 << 19  # the same for a block in training mode
 BLOCKED_MIN_ELEMENTS_INFER = 1 << 19  # the same for a call that takes the inference form (no grad, CPU)
-_forced: list[str] = []
+# the innermost `with impl(...)` of this thread (or asyncio task); None outside any
+_forced: contextvars.ContextVar[str | None] = contextvars.ContextVar("fopasm_impl", default=None)
 
 
 def _check(name: object, source: str) -> str:
@@ -53,8 +55,9 @@ def _check(name: object, source: str) -> str:
 
 def get_impl() -> str:
     """The path asked for now: the innermost :func:`impl`, else ``FOPASM_IMPL``, else ``"auto"``."""
-    if _forced:
-        return _forced[-1]
+    forced = _forced.get()
+    if forced is not None:
+        return forced
     return _check(os.environ.get("FOPASM_IMPL", "auto") or "auto", "the environment variable FOPASM_IMPL")
 
 
@@ -63,17 +66,19 @@ def impl(name: str) -> Iterator[None]:
     """Force the FoP-ASM blocks' execution path within a ``with`` block: ``"auto"``, ``"flat"``, ``"blocked"``
     or ``"autograd"`` (standard operators only, differentiable to any order).
 
+    The choice holds in the thread (or ``asyncio`` task) that enters the ``with``; other threads keep theirs.
+
     Example:
         >>> import torch, fopasm
         >>> block = fopasm.FoPASM(16)
         >>> with fopasm.impl("flat"):
         ...     out = block(torch.randn(1, 16, 8, 8), torch.randn(1, 2, 16, 8, 8))
     """
-    _forced.append(_check(name, "impl"))
+    token = _forced.set(_check(name, "impl"))
     try:
         yield
     finally:
-        _forced.pop()
+        _forced.reset(token)
 
 
 def standard_ops() -> bool:
