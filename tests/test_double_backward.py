@@ -121,25 +121,32 @@ def test_autograd_impl_passes_gradgradcheck(options, layout):
     assert torch.autograd.gradgradcheck(f, (center, aux, *params))
 
 
-def test_autograd_impl_serves_torch_func():
-    """``torch.func.grad`` and ``jvp`` through the block: custom Functions need ``setup_context`` for
-    them, which the fused ones do not define; the standard operators need nothing."""
+@pytest.mark.parametrize("impl", ["auto", "blocked", "autograd"])
+def test_torch_func_transforms_take_the_standard_operators(impl):
+    """``torch.func.grad``, ``jvp`` and per-sample gradients (``vmap`` of ``grad``) through the block on NHWC
+    views, whatever path is forced: custom Functions need ``setup_context`` for these transforms, which the
+    fused ones do not define, so inside a transform the block runs standard operators."""
     block = randomize(FoPASM(6, drop=0.0, dtype=torch.float64), 3).train()
     center, aux = (t.detach() for t in inputs(True))
     params = {k: v.detach() for k, v in block.named_parameters()}
 
-    def loss(p, center):
+    def loss(p, center, aux):
         out = torch.func.functional_call(block, p, (center, aux))
         return out.center.square().sum() + out.aux.square().sum() + out.reg_loss
 
-    with fopasm.impl("autograd"):
-        got = torch.func.grad(loss)(params, center)
-        _, tangent = torch.func.jvp(lambda c: loss(params, c), (center,), (torch.ones_like(center),))
+    with fopasm.impl(impl):
+        got = torch.func.grad(loss)(params, center, aux)
+        _, tangent = torch.func.jvp(lambda c: loss(params, c, aux), (center,), (torch.ones_like(center),))
+        per_sample = torch.func.vmap(torch.func.grad(loss), in_dims=(None, 0, 0))(
+            params, center.unsqueeze(1), aux.unsqueeze(1))
     c = center.clone().requires_grad_()
-    want = torch.autograd.grad(loss(dict(block.named_parameters()), c), [*block.parameters(), c])
+    want = torch.autograd.grad(loss(dict(block.named_parameters()), c, aux), [*block.parameters(), c])
     for name, w in zip(params, want):
         torch.testing.assert_close(got[name], w)
     torch.testing.assert_close(tangent, want[-1].sum())
+    one = torch.autograd.grad(loss(dict(block.named_parameters()), center[1:], aux[1:]), list(block.parameters()))
+    for name, w in zip(params, one):  # the second sample's own gradient (its loss alone)
+        torch.testing.assert_close(per_sample[name][1], w)
 
 
 @pytest.mark.parametrize("options", [{}, {"merge": "cat"}, {"lse_pool": False}, {"mean_pool": False}, {"lowpass": 3}])

@@ -24,8 +24,9 @@ environment, or :func:`impl` in code, forces one (``flat`` includes the inferenc
 CPU's fused ``autograd.Function`` kernels. Those compute first-order gradients, and differentiating their
 gradients again (a backward with ``create_graph=True`` followed by another through its result: gradient
 penalties, Hessian-vector products) raises a :class:`~fopasm.FoPASMError` that points here; under
-``autograd`` the block differentiates to any order, and ``torch.func`` transforms apply. On the CPU it is
-slower than ``auto``.
+``autograd`` the block differentiates to any order. On the CPU it is slower than ``auto``. Inside a
+``torch.func`` transform (``grad``, ``vmap``, ``jvp``, ``jacrev``, ...) the blocks take it whatever is
+forced, as they take the flat path under ``torch.compile``.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ import contextlib
 import contextvars
 import os
 from collections.abc import Iterator
+
+import torch
 
 from ._errors import FoPASMError
 
@@ -82,8 +85,15 @@ def impl(name: str) -> Iterator[None]:
 
 
 def standard_ops() -> bool:
-    """Whether the blocks run standard operators only (``autograd``): no fused Functions, any-order gradients."""
-    return get_impl() == "autograd"
+    """Whether the blocks run standard operators only: under ``autograd``, and inside a ``torch.func``
+    transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail."""
+    return get_impl() == "autograd" or _functorch_active()
+
+
+def _functorch_active() -> bool:
+    """Whether a ``torch.func`` transform is running (its interpreter stack is not empty; ~0.1 us)."""
+    peek = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)
+    return peek is not None and peek() is not None
 
 
 def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False,

@@ -164,10 +164,12 @@ class FoPASM(nn.Module):
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
         compiling = tracing()
-        standard = standard_ops()  # fopasm.impl("autograd"): none of the CPU's fused Functions
+        # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions (compiled, the flat path takes
+        # standard operators anyway, and reading the choice would only add a guard on it)
+        standard = not compiling and standard_ops()
         infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
         blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
-            use_blocked(aux.device.type, aux.numel(), compiling, self.training, inference=infer)
+            use_blocked(aux.device.type, aux.numel(), compiling or standard, self.training, inference=infer)
         if infer and not blocked:
             # no autograd: residuals factored, outputs into the inputs' memory if allowed
             new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss, inplace=inplace)

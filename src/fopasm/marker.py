@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from ._errors import FoPASMError
 from ._impl import standard_ops
-from ._ops import MarkerHidden, proj
+from ._ops import MarkerHidden, proj, tracing
 from ._update import InputFromOutput
 from .functional import angular_marker, check_kernel, check_views
 
@@ -135,7 +135,7 @@ class FoPMarker(nn.Module):
         check_views(center, aux, self.channels)
         w_x, w_phi, bias = self._folded_weights()
         x, x1 = aux.flatten(-2), center.flatten(-2)
-        if self.lowpass > 1 or standard_ops():  # the low-pass acts on D itself (or standard operators are
+        if self.lowpass > 1 or (not tracing() and standard_ops()):  # the low-pass acts on D itself (or standard operators are
             # asked for, fopasm.impl("autograd")): pool the materialised D
             phi = self.angular_marker(center, aux).flatten(-2)
             h = proj(w_x, x) + proj(w_phi, phi)
