@@ -1,4 +1,4 @@
-"""Which execution path the FoP-ASM block takes: ``flat`` (whole tensors) or ``blocked`` (pixel blocks).
+"""Which execution path the FoP-ASM block takes: ``flat`` (whole tensors), ``blocked`` (pixel blocks), ``autograd``.
 
 All compute the same equations (and pass the same tests against the per-view reference). They
 differ in how they walk memory:

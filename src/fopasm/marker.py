@@ -135,8 +135,9 @@ class FoPMarker(nn.Module):
         check_views(center, aux, self.channels)
         w_x, w_phi, bias = self._folded_weights()
         x, x1 = aux.flatten(-2), center.flatten(-2)
-        if self.lowpass > 1 or (not tracing() and standard_ops()):  # the low-pass acts on D itself (or standard operators are
-            # asked for, fopasm.impl("autograd")): pool the materialised D
+        # the low-pass acts on D itself, and standard operators are asked for (fopasm.impl("autograd"), torch.func):
+        # pool the materialised D
+        if self.lowpass > 1 or (not tracing() and standard_ops()):
             phi = self.angular_marker(center, aux).flatten(-2)
             h = proj(w_x, x) + proj(w_phi, phi)
             h = h if bias is None else h + bias[:, None]
