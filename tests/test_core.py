@@ -351,6 +351,15 @@ def test_gradients_reach_every_parameter():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
+@pytest.fixture
+def fresh_dynamo():
+    """Empty Dynamo caches: every compile test compiles new blocks, and ``FoPASM.forward``'s entries (one per
+    block, layout, ``requires_grad`` and path) would otherwise add up across the tests in one process toward
+    Dynamo's recompile limit (8), which ``fullgraph=True`` turns into a failure."""
+    torch._dynamo.reset()
+
+
+@pytest.mark.usefixtures("fresh_dynamo")
 def test_compile_fullgraph_equals_eager():
     block = randomize(FoPASM(16), 2).eval()
     x, y = torch.randn(2, 16, 6, 7), torch.randn(2, 3, 16, 6, 7)
@@ -359,6 +368,7 @@ def test_compile_fullgraph_equals_eager():
         torch.testing.assert_close(got, want)
 
 
+@pytest.mark.usefixtures("fresh_dynamo")
 def test_compile_fullgraph_training_equals_eager():
     """The fused autograd Functions trace: forward and backward under torch.compile(fullgraph=True)."""
     block = randomize(FoPASM(16, drop=0.0), 2).train()
@@ -375,6 +385,7 @@ def nhwc_views(b, a, c, h, w):
 
 
 @pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+@pytest.mark.usefixtures("fresh_dynamo")
 def test_compile_dynamic_shapes_equals_eager(layout):
     """Compiled once with symbolic shapes, the block serves maps of other sizes (as when a model trained on
     crops evaluates whole images): the layout checks guard on Python bools, not symbolic expressions, which
