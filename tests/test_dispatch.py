@@ -57,7 +57,7 @@ def test_impl_holds_in_its_own_thread():
     let one thread's exit pop the other's choice)."""
     import threading
 
-    barrier, seen = threading.Barrier(2), {}
+    barrier, seen = threading.Barrier(2, timeout=30), {}  # a thread that fails breaks it for the other: no hang
 
     def run(outer: str, inner: str) -> None:
         with fopasm.impl(outer):
