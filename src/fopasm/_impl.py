@@ -39,6 +39,7 @@ from collections.abc import Iterator
 import torch
 
 from ._errors import FoPASMError
+from ._ops import tracing
 
 __all__ = ["get_impl", "impl"]
 
@@ -85,9 +86,13 @@ def impl(name: str) -> Iterator[None]:
 
 
 def standard_ops() -> bool:
-    """Whether the blocks run standard operators only: under ``autograd``, and inside a ``torch.func``
-    transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail."""
-    return get_impl() == "autograd" or _functorch_active()
+    """Whether the blocks are to run standard operators only: under ``autograd``, and inside a ``torch.func``
+    transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail.
+
+    False while ``torch.compile`` or ``torch.export`` traces: the flat path takes standard operators there
+    anyway, and reading the choice would only add a guard on it (a recompile per forced path).
+    """
+    return not tracing() and (get_impl() == "autograd" or _functorch_active())
 
 
 def _functorch_active() -> bool:

@@ -164,9 +164,7 @@ class FoPASM(nn.Module):
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
         compiling = tracing()
-        # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions (compiled, the flat path takes
-        # standard operators anyway, and reading the choice would only add a guard on it)
-        standard = not compiling and standard_ops()
+        standard = standard_ops()  # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions
         infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
         blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
             use_blocked(aux.device.type, aux.numel(), compiling or standard, self.training, inference=infer)

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from ._errors import FoPASMError
 from ._impl import standard_ops
-from ._ops import ChannelPool, tracing
+from ._ops import ChannelPool
 
 __all__ = ["angular_marker", "avg_lowpass", "check_kernel", "check_views", "subspace_loss"]
 
@@ -114,7 +114,7 @@ def angular_marker(
     if not (mean_pool or lse_pool):
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
-    if not tracing() and standard_ops():  # fopasm.impl("autograd"), torch.func: standard operators, any order
+    if standard_ops():  # fopasm.impl("autograd"), torch.func: standard operators, differentiable to any order
         d = avg_lowpass(aux - center.unsqueeze(1), lowpass)
         lse = None
         if lse_pool:  # in float32 for float16 maps, whose D / tau overflows for |D| > 4.6e3

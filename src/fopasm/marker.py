@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from ._errors import FoPASMError
 from ._impl import standard_ops
-from ._ops import MarkerHidden, proj, tracing
+from ._ops import MarkerHidden, proj
 from ._update import InputFromOutput
 from .functional import angular_marker, check_kernel, check_views
 
@@ -137,7 +137,7 @@ class FoPMarker(nn.Module):
         x, x1 = aux.flatten(-2), center.flatten(-2)
         # the low-pass acts on D itself, and standard operators are asked for (fopasm.impl("autograd"), torch.func):
         # pool the materialised D
-        if self.lowpass > 1 or (not tracing() and standard_ops()):
+        if self.lowpass > 1 or standard_ops():
             phi = self.angular_marker(center, aux).flatten(-2)
             h = proj(w_x, x) + proj(w_phi, phi)
             h = h if bias is None else h + bias[:, None]
