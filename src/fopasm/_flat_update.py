@@ -135,7 +135,7 @@ def update_forward(center, x1, x, g, *args,
 
 def update_backward(inner: _Inner, g_center, g_aux, g_loss) -> tuple:
     """The gradients of :func:`update_forward`'s tensor arguments, ``center`` to ``gamma`` (``inner`` as saved)."""
-    return inner.fn.backward(inner, g_center, g_aux, g_loss)[:11]
+    return inner.fn.grads(inner, g_center, g_aux, g_loss)[:11]
 
 
 class SubspaceUpdate(torch.autograd.Function):
@@ -176,6 +176,12 @@ class SubspaceUpdate(torch.autograd.Function):
     @staticmethod
     @first_order
     def backward(ctx, g_center, g_aux, g_loss):
+        return SubspaceUpdate.grads(ctx, g_center, g_aux, g_loss)
+
+    @staticmethod
+    def grads(ctx, g_center, g_aux, g_loss):
+        """The backward's body: :func:`update_backward` calls it with an :class:`_Inner` for ``ctx``
+        (compiled autograd traces a Function's ``backward`` only with a context of its own)."""
         g, w_up, w_sd, w_su, star, zt, rp, keep, err = ctx.saved_tensors
         rows1, coef, rate, scale, has_bup, has_bsd, has_bsu, (b, h, w, c) = ctx.meta
         needs = ctx.needs_input_grad
@@ -245,6 +251,12 @@ class FactoredUpdate(torch.autograd.Function):
     @staticmethod
     @first_order
     def backward(ctx, g_center, g_aux, g_loss):
+        return FactoredUpdate.grads(ctx, g_center, g_aux, g_loss)
+
+    @staticmethod
+    def grads(ctx, g_center, g_aux, g_loss):
+        """The backward's body: :func:`update_backward` calls it with an :class:`_Inner` for ``ctx``
+        (compiled autograd traces a Function's ``backward`` only with a context of its own)."""
         x1, g, w_up, b_up, w_sd, w_su, mat, beta, zt, rp, keep, e1, e, ete, f, etf, gram, gsum = ctx.saved_tensors
         rows1, coef, rate, scale, has_bsd, has_bsu, (b, h, w, c) = ctx.meta
         needs = ctx.needs_input_grad

@@ -13,6 +13,7 @@ Shapes: views folded into the leading dim, channels at dim -2, pixels at dim -1,
 from __future__ import annotations
 
 import math
+import sys
 
 import torch
 from torch import Tensor
@@ -138,6 +139,7 @@ class InputFromOutput:
     for any saved tensor; the marker's backward drops them once used. Not for ``torch.compile`` or
     ``torch.export`` (a Python object between two Functions), nor inside activation checkpointing,
     which recomputes the block anyway: :class:`~fopasm.FoPASM` links its parts only in eager training.
+    Compiled autograd over that eager forward runs the linked backward (``tests/test_compiled_autograd.py``).
     """
 
     __slots__ = ("parts",)
@@ -183,13 +185,23 @@ def _autocast(device_type: str) -> bool:
         return torch.is_autocast_cpu_enabled() if device_type == "cpu" else torch.is_autocast_enabled()
 
 
+def _in_compiled_autograd() -> bool:
+    """Whether compiled autograd's graph is running (``torch._dynamo.compiled_autograd``; not imported: no)."""
+    module = sys.modules.get("torch._dynamo.compiled_autograd")
+    return bool(getattr(module, "in_compiled_autograd_region", False))
+
+
 class _After(torch.autograd.Function):
     @staticmethod
     def forward(ctx, t, out):
+        ctx.out_meta = out.shape, out.dtype
         return t.clone()
 
     @staticmethod
     def backward(ctx, grad):  # the identity: differentiable to any order, no first_order guard
+        if _in_compiled_autograd():  # it adds a None gradient to out's others (torch 2.14): a zero of no memory
+            shape, dtype = ctx.out_meta
+            return grad, grad.new_zeros((), dtype=dtype).expand(shape)
         return grad, None
 
 
