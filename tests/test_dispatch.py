@@ -81,6 +81,26 @@ def test_impl_holds_in_its_own_thread():
     assert fopasm.get_impl() == "auto"
 
 
+def test_a_thread_started_inside_impl_takes_it_through_copy_context():
+    """As ``impl``'s docstring says: a new thread starts without the choice, and ``copy_context().run`` hands it on."""
+    import contextvars
+    import threading
+
+    seen = {}
+
+    def record(name: str) -> None:
+        seen[name] = fopasm.get_impl()
+
+    with fopasm.impl("blocked"):
+        plain = threading.Thread(target=record, args=("plain",))
+        context = contextvars.copy_context()
+        copied = threading.Thread(target=context.run, args=(record, "copied"))
+        for t in (plain, copied):
+            t.start()
+            t.join()
+    assert seen == {"plain": "auto", "copied": "blocked"}
+
+
 def test_the_environment_variable_chooses_the_path_in_a_new_process():
     """``FOPASM_IMPL=blocked`` runs the blocked Functions on a small map (which auto runs flat)."""
     code = ("import torch, fopasm, fopasm._ops as ops\n"

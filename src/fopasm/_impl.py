@@ -71,6 +71,8 @@ def impl(name: str) -> Iterator[None]:
     or ``"autograd"`` (standard operators only, differentiable to any order).
 
     The choice holds in the thread (or ``asyncio`` task) that enters the ``with``; other threads keep theirs.
+    A thread started inside the ``with`` starts without it (Python threads begin with an empty context): run
+    its target in ``contextvars.copy_context().run``, or set ``FOPASM_IMPL``, which every thread reads.
 
     Example:
         >>> import torch, fopasm
