@@ -229,10 +229,18 @@ class _MaskedUpdate(torch.autograd.Function):
         return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
 
 
-def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Tensor:
-    """``X^ = X + gamma * Dropout_p(r)``."""
+def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool, cpu_mask: bool = False) -> Tensor:
+    """``X^ = X + gamma * Dropout_p(r)``.
+
+    ``cpu``: the CPU's eager steps (:class:`_MaskedUpdate`); ``cpu_mask``: the CPU under ``torch.compile``, the
+    same 16-bit mask as a traced expression (the compiler's own random numbers for ``native_dropout`` are
+    one scalar Philox draw per element on the CPU: 4.2 against 1.2 ms for 327,680 elements, compiled).
+    """
     if p > 0 and cpu:
         return _MaskedUpdate.apply(views, r, gamma, p)
+    if p > 0 and cpu_mask:
+        keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=r.dim() == 3)
+        return torch.addcmul(views, r * keep, gamma / rate)
     r = torch.native_dropout(r, p, True)[0] if p > 0 else r
     # gamma as it is (float32): under float16 autocast its gradient, a sum over every pixel, stays finite
     return torch.addcmul(views, r, gamma)
@@ -267,7 +275,8 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     mk, sub = block._modules["marker"], block._modules["subspace"]
     b, a, c, hh, ww = aux.shape
     n = hh * ww
-    cpu = CPU_STEPS and not standard and aux.device.type == "cpu" and not tracing()
+    cpu_ops = CPU_STEPS and not standard and aux.device.type == "cpu"  # the CPU's GEMM forms and dropout mask
+    cpu = cpu_ops and not tracing()  # and its eager steps (fused Functions, in-place floors)
     p = sub._modules["drop"].p if sub.training else 0.0
     reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
@@ -292,11 +301,12 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     w_z, w_x = mk.down.weight.flatten(1).split([mk.embed_dim, c], dim=1)
     phi = phi.reshape(*x.shape[:-1], phi.shape[-1]).to(x.dtype)
     if cpu:  # W_q folded in: h = W_x X + (W_z W_q) Phi + (W_z b_q + b_down); no embed_dim-wide Z over the tokens
+        # (eager only: Inductor's partitioner fails on the weights' product inside activation checkpointing)
         w_phi, bias = w_z @ mk.proj.weight.flatten(1), _affine(w_z, mk.proj.bias, mk.down.bias)
         h = _lin(x, w_x, acc=_lin(phi, w_phi, bias, cpu=cpu), cpu=cpu)
     else:
         z = _lin(phi, mk.proj.weight.flatten(1), mk.proj.bias)
-        h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu), cpu=cpu)
+        h = _lin(x, w_x, acc=_lin(z, w_z, mk.down.bias, cpu=cpu_ops), cpu=cpu_ops)
     g = mk.act(h)
     if cpu and sub.project and x.dim() == 2 and _plain(g, x, x1, mk.up.weight, sub.up.weight):
         # on the CPU, the rest as one Function (no concatenations, no mse_loss nodes)
@@ -304,14 +314,14 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
             center, x1, x, g, mk.up.weight.flatten(1), mk.up.bias, sub.down.weight.flatten(1), sub.down.bias,
             sub.up.weight.flatten(1), sub.up.bias, sub.gamma, p, scale)
         return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
-    r = _lin(g, mk.up.weight.flatten(1), mk.up.bias, cpu=cpu)  # the angular residual of every aux view
+    r = _lin(g, mk.up.weight.flatten(1), mk.up.bias, cpu=cpu_ops)  # the angular residual of every aux view
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
-        return center, _to_maps(_update(x, r, sub.gamma, p, cpu), aux.shape)[0], None
+        return center, _to_maps(_update(x, r, sub.gamma, p, cpu, cpu_ops), aux.shape)[0], None
     r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view, the centers first
-    r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias, cpu=cpu), sub.up.weight.flatten(1),
-                  sub.up.bias, cpu=cpu)
+    r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias, cpu=cpu_ops), sub.up.weight.flatten(1),
+                  sub.up.bias, cpu=cpu_ops)
     views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
-    center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu), center.shape, aux.shape)
+    center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu, cpu_ops), center.shape, aux.shape)
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
     # on the same strides as without the block.
     center_hat = like_layout(center_hat.flatten(-2), center.flatten(-2)).reshape(center.shape)

@@ -37,13 +37,19 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     The mask is uint8, not bool: on the CPU, torch 2.14 converts or multiplies a bool tensor into float
     5-15x slower than a uint8 one (262k elements: 456 vs 31 us). The comparison writes its 0/1 bytes
     straight into a uint8 tensor (``out=``), which is also 4-5x faster than making a bool tensor
-    (327,680 elements: 40 vs 190 us).
+    (327,680 elements: 40 vs 190 us). Traced (``torch.compile``, ``torch.export``), the words come from
+    ``torch.randint`` over the same range (Dynamo breaks the graph at ``random_``) and the mask is bool, which
+    the compiler fuses into what reads it.
     """
     n = math.prod(shape)
     drop = round(p * 65536)
-    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
-    keep = torch.empty(n, dtype=torch.uint8, device=device)
-    torch.ge(bits.view(torch.int16)[:n], drop - 32768, out=keep)
+    if tracing():  # out of place (Dynamo breaks the graph at random_); bool, which the compiler fuses into its reader
+        bits = torch.randint(-(2**63), 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=device)
+        keep = torch.ge(bits.view(torch.int16)[:n], drop - 32768)
+    else:
+        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
+        keep = torch.empty(n, dtype=torch.uint8, device=device)
+        torch.ge(bits.view(torch.int16)[:n], drop - 32768, out=keep)
     if cl:
         return keep.view(*shape[:-2], shape[-1], shape[-2]).transpose(-1, -2), 1.0 - drop / 65536
     return keep.view(shape), 1.0 - drop / 65536
