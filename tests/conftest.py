@@ -38,3 +38,11 @@ def fused_cpu_adamw() -> bool:
     except RuntimeError:
         return False
     return True
+
+
+@pytest.fixture
+def fresh_dynamo():
+    """Empty Dynamo caches: every compile test compiles new blocks, and ``FoPASM.forward``'s entries (one per
+    block, layout, ``requires_grad`` and path) would otherwise add up across the tests in one process toward
+    Dynamo's recompile limit (8), which ``fullgraph=True`` turns into a failure."""
+    torch._dynamo.reset()

@@ -15,10 +15,7 @@ import torch
 import fopasm
 from fopasm._update import dropout_keep_mask
 
-
-@pytest.fixture(autouse=True)
-def fresh_dynamo():
-    torch._dynamo.reset()
+pytestmark = pytest.mark.usefixtures("fresh_dynamo")
 
 
 def test_compiled_keep_mask_is_bernoulli_in_every_lane():

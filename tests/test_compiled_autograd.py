@@ -65,8 +65,8 @@ CASES = [
 @pytest.mark.parametrize("around", ["forward+backward", "backward"])
 @pytest.mark.parametrize("path, h, layout, options, functions", CASES,
                          ids=["-".join([c[0], str(c[1]), c[2], *map(str, c[3].values())]) for c in CASES])
+@pytest.mark.usefixtures("fresh_dynamo")
 def test_compiled_autograd_equals_eager(path, h, layout, options, functions, around, count_calls):
-    torch._dynamo.reset()
     torch.manual_seed(0)
     block = fopasm.FoPASM(32, **options).train()
     with torch.no_grad():

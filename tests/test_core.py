@@ -351,14 +351,6 @@ def test_gradients_reach_every_parameter():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
-@pytest.fixture
-def fresh_dynamo():
-    """Empty Dynamo caches: every compile test compiles new blocks, and ``FoPASM.forward``'s entries (one per
-    block, layout, ``requires_grad`` and path) would otherwise add up across the tests in one process toward
-    Dynamo's recompile limit (8), which ``fullgraph=True`` turns into a failure."""
-    torch._dynamo.reset()
-
-
 @pytest.mark.usefixtures("fresh_dynamo")
 def test_compile_fullgraph_equals_eager():
     block = randomize(FoPASM(16), 2).eval()

@@ -229,16 +229,16 @@ class _MaskedUpdate(torch.autograd.Function):
         return grad, masked.mul_(ctx.coef) if ctx.needs_input_grad[1] else None, grad_gamma, None
 
 
-def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool, cpu_mask: bool = False) -> Tensor:
+def _update(views: Tensor, r: Tensor, gamma: Tensor, p: float, cpu: bool) -> Tensor:
     """``X^ = X + gamma * Dropout_p(r)``.
 
-    ``cpu``: the CPU's eager steps (:class:`_MaskedUpdate`); ``cpu_mask``: the CPU under ``torch.compile``, the
-    same 16-bit mask as a traced expression (the compiler's own random numbers for ``native_dropout`` are
-    one scalar Philox draw per element on the CPU: 4.2 against 1.2 ms for 327,680 elements, compiled).
+    ``cpu``: the CPU's 16-bit dropout mask, eagerly in :class:`_MaskedUpdate`, traced (``torch.compile``) as an
+    expression: the compiler's own random numbers for ``native_dropout`` are one scalar Philox draw per element
+    on the CPU (4.2 against 1.2 ms for 327,680 elements, compiled).
     """
     if p > 0 and cpu:
-        return _MaskedUpdate.apply(views, r, gamma, p)
-    if p > 0 and cpu_mask:
+        if not tracing():
+            return _MaskedUpdate.apply(views, r, gamma, p)
         keep, rate = dropout_keep_mask(r.shape, p, r.device, cl=r.dim() == 3)
         return torch.addcmul(views, r * keep, gamma / rate)
     r = torch.native_dropout(r, p, True)[0] if p > 0 else r
@@ -316,12 +316,12 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
         return center_hat, _to_maps(aux_hat, aux.shape)[0], loss
     r = _lin(g, mk.up.weight.flatten(1), mk.up.bias, cpu=cpu_ops)  # the angular residual of every aux view
     if not sub.project:  # the residuals update the auxiliary views directly; the center passes
-        return center, _to_maps(_update(x, r, sub.gamma, p, cpu, cpu_ops), aux.shape)[0], None
+        return center, _to_maps(_update(x, r, sub.gamma, p, cpu_ops), aux.shape)[0], None
     r_star = _cat_views(x1.to(r.dtype), r)  # r* of every view, the centers first
     r_proj = _lin(_lin(r_star, sub.down.weight.flatten(1), sub.down.bias, cpu=cpu_ops), sub.up.weight.flatten(1),
                   sub.up.bias, cpu=cpu_ops)
     views = _cat_views(x1, x)  # in the memory layout of aux, so a fresh block returns its inputs exactly
-    center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu, cpu_ops), center.shape, aux.shape)
+    center_hat, aux_hat = _to_maps(_update(views, r_proj, sub.gamma, p, cpu_ops), center.shape, aux.shape)
     # Each output in its input's layout (LFX's center is NCHW, its views NHWC): what follows computes
     # on the same strides as without the block.
     center_hat = like_layout(center_hat.flatten(-2), center.flatten(-2)).reshape(center.shape)
