@@ -75,3 +75,30 @@ def test_compiled_dropout_forward_and_backward_use_one_mask(checkpoint):
         kept = float((d_aux != 0).float().mean())
         assert abs(kept - 0.7) < 0.05, kept  # 2*3*64*16 = 6144 elements: the rate's sd is 0.006
         center.grad = aux.grad = None
+
+
+@pytest.mark.parametrize(("layout", "backend"), [("nhwc", "aot_eager"), ("nchw", "aot_eager"), ("nhwc", "inductor")])
+def test_a_graph_drawing_from_the_generator_drops_what_eager_drops(layout, backend):
+    """Compiled with a backend that draws from the CPU generator as eager does (aot_eager; inductor with
+    ``fallback_random``), the block drops the elements eager drops: the same outputs and gradients from one seed."""
+    torch.manual_seed(0)
+    block = fopasm.FoPASM(16, drop=0.3, gamma_init=0.5).train()
+    center = torch.randn(2, 16, 8, 8)
+    aux = torch.randn(2, 3, 8, 8, 16).permute(0, 1, 4, 2, 3) if layout == "nhwc" else torch.randn(2, 3, 16, 8, 8)
+    g_center, g_aux = torch.randn_like(center), torch.randn_like(aux)
+
+    def run(fn):
+        torch.manual_seed(1)
+        c, a = center.clone().requires_grad_(), aux.clone().requires_grad_()
+        new_center, new_aux, loss = fn(c, a)
+        grads = torch.autograd.grad([new_center, new_aux, loss], [c, a, block.gamma], [g_center, g_aux, None])
+        return new_center, new_aux, loss, *grads
+
+    eager = run(block)
+    with torch._inductor.config.patch(fallback_random=True):
+        traced = run(torch.compile(block, fullgraph=True, backend=backend))
+    dropped = eager[1] == aux  # the update's zeros: dropped residuals
+    assert 0.2 < float(dropped.float().mean()) < 0.4
+    assert torch.equal(traced[1] == aux, dropped)
+    for got, want in zip(traced, eager):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)

@@ -166,17 +166,45 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_torchrun_two_processes_gloo(tmp_path, cache):
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+def test_torchrun_two_processes_gloo(tmp_path, cache, compiled):
+    """Two processes (gloo) train one model; with ``--compile`` (aot_eager) the DDP module goes through
+    torch.compile (Dynamo splits its graph at DDP's gradient buckets)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
            str(EXAMPLES / "train_lfx_urbanlf.py"), "--size", "32", "32", "--num-samples", "8", "--batch-size", "2",
            "--epochs", "1", "--max-steps", "2", "--num-figures", "1", "--device", "cpu",
-           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache)]
+           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache), *(["--compile", "aot_eager"] if compiled else [])]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert ("training through torch.compile (backend aot_eager)" in proc.stdout) == compiled
     ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)
     assert ckpt["config"]["world_size"] == 2 and ckpt["step"] == 2
     assert "mIoU" in json.loads((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
+
+
+def test_compile_trains_through_torch_compile_and_its_checkpoint_resumes_eagerly(tmp_path, cache, fresh_dynamo):
+    """``--compile`` (backend aot_eager: Dynamo and AOT autograd, eager kernels; inductor's C++ builds take
+    minutes here) runs the training steps through torch.compile: Dynamo captures the model, the first step's
+    loss is eager's to rounding, the checkpoint has the plain module's keys, and an eager run resumes it.
+    (That a compiled LFX's gradients equal eager's is tests/test_compile_lfx.py's; two steps of this tiny
+    model do not show it: batch 2 at 32x32 leaves BatchNorm one pixel a sample at stage 4, which blows
+    rounding up.)"""
+    from torch._dynamo.utils import counters
+
+    counters.clear()
+    seg(tmp_path / "eager", cache, "--max-steps", "1")
+    assert not counters["stats"]["unique_graphs"]
+    seg(tmp_path / "compiled", cache, "--max-steps", "1", "--compile", "aot_eager")
+    assert counters["stats"]["unique_graphs"] >= 1
+    losses = [json.loads((tmp_path / run / "metrics.jsonl").read_text().splitlines()[-1])["train_loss"]
+              for run in ("eager", "compiled")]
+    assert losses[1] == pytest.approx(losses[0], rel=1e-4)
+    eager = torch.load(tmp_path / "eager" / "last.pt", weights_only=True)
+    compiled = torch.load(tmp_path / "compiled" / "last.pt", weights_only=True)
+    assert compiled["model"].keys() == eager["model"].keys() and compiled["step"] == 1
+    seg(tmp_path / "compiled", cache, "--max-steps", "2", "--resume")
+    assert torch.load(tmp_path / "compiled" / "last.pt", weights_only=True)["step"] == 2
 
 
 def test_bf16_autocast_trains_without_nans(tmp_path, cache):

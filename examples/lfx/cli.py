@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+import torch
+
 from fopasm import FoPASMError
 
 from .errors import NonFiniteLossError
@@ -110,6 +112,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--clip-grad", type=float, default=0.0, help="gradient-norm clipping (0: off)")
     g.add_argument("--amp", nargs="?", const="auto", default="off", choices=("off", "auto", "bf16", "fp16"),
                    help="mixed precision: bare --amp = bf16 on CPU, bf16 (or fp16 + GradScaler) on GPU")
+    g.add_argument("--compile", nargs="?", const="inductor", default=None, metavar="BACKEND",
+                   help="train through torch.compile (bare --compile: backend inductor; see "
+                        "torch.compiler.list_backends()). The first step compiles, minutes on a CPU; evaluation "
+                        "runs eagerly; checkpoints are the same with or without it")
 
     g = parser.add_argument_group("run")
     g.add_argument("--out", type=Path, default=None, help="output folder: checkpoints, metrics.jsonl, figures")
@@ -140,5 +146,10 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     if args.lr is not None and not args.lr > 0:
         parser.error(f"--lr must be > 0, got {args.lr}")
+    if args.compile is not None:
+        backends = torch.compiler.list_backends(exclude_tags=())
+        if args.compile not in backends:
+            parser.error(f"--compile {args.compile} is not a torch.compile backend here; expected one of "
+                         f"{', '.join(torch.compiler.list_backends())} (or a debugging one, e.g. aot_eager or eager)")
     if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0):
         parser.error(f"--gamma-init and --reg-weight set FoP-ASM, which --model {args.model} does not have")

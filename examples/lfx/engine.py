@@ -210,6 +210,10 @@ def fit(
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
     net = (DistributedDataParallel(model, device_ids=[runtime.device.index] if runtime.device.type == "cuda" else None)
            if runtime.distributed else model)
+    if getattr(args, "compile", None):  # the training steps only; evaluation, figures and checkpoints use `model`
+        net = torch.compile(net, backend=args.compile)
+        if runtime.is_main:
+            print(f"training through torch.compile (backend {args.compile}): the first step compiles the model")
 
     sampler = ResumableSampler(train_set, runtime, args.seed)
     loader_gen = torch.Generator()  # DataLoader draws worker seeds from here, not from the global RNG

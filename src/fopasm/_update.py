@@ -38,14 +38,18 @@ def dropout_keep_mask(shape: torch.Size, p: float, device: torch.device, cl: boo
     5-15x slower than a uint8 one (262k elements: 456 vs 31 us). The comparison writes its 0/1 bytes
     straight into a uint8 tensor (``out=``), which is also 4-5x faster than making a bool tensor
     (327,680 elements: 40 vs 190 us). Traced (``torch.compile``, ``torch.export``), the words come from
-    ``torch.randint`` over the same range (Dynamo breaks the graph at ``random_``) and the mask is bool, which
-    the compiler fuses into what reads it.
+    ``torch.randint`` over the same range (Dynamo breaks the graph at ``random_``), their top bit flipped back
+    to the generator's (so a graph that draws from the generator, as backends ``aot_eager`` and ``eager`` and
+    inductor with ``fallback_random`` do, drops what eager drops), and the mask is bool, which the compiler
+    fuses into what reads it.
     """
     n = math.prod(shape)
     drop = round(p * 65536)
     if tracing():  # out of place (Dynamo breaks the graph at random_); bool, which the compiler fuses into its reader
+        # randint over the full range is low + draw % (2**64 - 1): the raw draw with its top bit flipped (but for
+        # one draw in 2**64), which the XOR flips back
         bits = torch.randint(-(2**63), 2**63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=device)
-        keep = torch.ge(bits.view(torch.int16)[:n], drop - 32768)
+        keep = torch.ge(bits.bitwise_xor(-(2**63)).view(torch.int16)[:n], drop - 32768)
     else:
         bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), None)
         keep = torch.empty(n, dtype=torch.uint8, device=device)
