@@ -243,6 +243,8 @@ def test_command_line_errors_are_one_line_with_exit_status_2(tmp_path):
     # a bad flag combination, and a bad value: argparse's errors in the same one-line form
     assert_one_line_error(run_script("train_lfx_dutlf.py", "--model", "center", "--gamma-init", "0.5"), "--model center")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--epochs", "0"), "--epochs")
+    assert_one_line_error(run_script("train_lfx_urbanlf.py", "--compile", "no_such_backend"), "--compile no_such_backend",
+                          "inductor")
     # --debug shows the traceback instead
     proc = run_script("train_lfx_urbanlf.py", "--data-root", str(wrong), "--out", str(tmp_path / "d"), "--debug")
     assert proc.returncode != 0 and "Traceback" in proc.stderr
