@@ -17,12 +17,12 @@ def randn(seed, *shape, dtype=torch.float64):
     return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
 
 
-def randomize(block, seed=0):
-    """Give every parameter, gamma included, a non-trivial value."""
+def randomize(block, seed=0, std=0.3):
+    """Give every parameter, gamma included, a non-trivial value (normal, standard deviation ``std``)."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in block.parameters():
-            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * 0.3)
+            p.copy_(torch.randn(p.shape, generator=g, dtype=p.dtype) * std)
     return block
 
 

@@ -14,18 +14,11 @@ import pytest
 import timm
 import torch
 import torchvision
+from test_core import randomize
 from torch.export import Dim
 
 import fopasm
 from fopasm.wrap import wrap
-
-
-def _randomize(module: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
-    return module
 
 
 def _session(model: torch.nn.Module, args: tuple, path, names: list[str], **export) -> onnxruntime.InferenceSession:
@@ -56,7 +49,7 @@ class _Block(torch.nn.Module):
 @pytest.mark.parametrize("layout", ["nchw", "nhwc"])
 @pytest.mark.parametrize("need_loss", [False, True])
 def test_block_onnx_with_dynamic_batch_and_size(tmp_path, layout, need_loss):
-    model = _Block(_randomize(fopasm.FoPASM(32)).eval(), need_loss)
+    model = _Block(randomize(fopasm.FoPASM(32), std=0.2).eval(), need_loss)
 
     def inputs(b, h, w):
         aux = torch.randn(b, 4, h, w, 32).permute(0, 1, 4, 2, 3) if layout == "nhwc" else torch.randn(b, 4, 32, h, w)
@@ -88,7 +81,7 @@ class _Centers(torch.nn.Module):
 def test_wrapped_backbone_onnx(tmp_path, make, aux_path):
     torch.manual_seed(0)
     model = wrap(make(), num_views=3, aux_path=aux_path)
-    _randomize(model.adapters)
+    randomize(model.adapters, std=0.2)
     model = _Centers(model).eval()
     views = torch.rand(1, 3, 3, 64, 64)
     session = _session(model, (views,), tmp_path / "wrapped.onnx", ["views"])
@@ -111,7 +104,7 @@ def test_lfx_b0_onnx(tmp_path):
     torch.manual_seed(0)
     lfx = build_lfx("seg", "b0", num_views=5)
     for block in lfx.fopasm.values():
-        _randomize(block)
+        randomize(block, std=0.2)
     model = Logits(lfx).eval()
     views = torch.randn(1, 5, 3, 64, 64)
     session = _session(model, (views,), tmp_path / "lfx.onnx", ["views"])

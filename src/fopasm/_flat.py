@@ -54,9 +54,9 @@ from ._flat_train import TokenBlock, token_block_applies
 from ._flat_update import update_function
 from ._infer import _affine, channels_last, conv_params
 from ._once import first_order
-from ._ops import _EXP_FLOOR, like_layout, tracing
+from ._ops import like_layout, tracing
 from ._update import dropout_keep_mask
-from .functional import avg_lowpass
+from .functional import _pooled_marker, avg_lowpass
 
 __all__ = ["flat_block"]
 
@@ -171,18 +171,8 @@ def _marker(mk, d: Tensor, hw: tuple[int, int], cpu: bool) -> Tensor:
         d = d.float()
     if cpu and mk.lse_pool and d.dtype in (torch.float32, torch.float64):
         return _marker_cpu(mk, d)
-    pools = [d.mean(dim=-1, keepdim=True)] if mk.mean_pool else []
-    if mk.lse_pool:
-        scaled = d * (1.0 / mk.tau)
-        if cpu:  # exp() never sees an exponent below -80: no subnormal results. In place and outside
-            # autograd: a floored term's gradient, its softmax weight, is below e^-80 either way.
-            with torch.no_grad():
-                torch.maximum(scaled, scaled.amax(dim=-1, keepdim=True).add_(_EXP_FLOOR), out=scaled)
-        lse = torch.logsumexp(scaled, dim=-1, keepdim=True)
-        if mk.mean_pool and mk.merge == "add":
-            return torch.add(pools[0], lse, alpha=mk.tau)  # A + P in one step
-        pools.append(lse * mk.tau)
-    return pools[0] if len(pools) == 1 else torch.cat(pools, dim=-1)
+    # on the CPU (bfloat16) exp() never sees an exponent below -80: no subnormal results
+    return _pooled_marker(d, -1, mk.tau, mk.mean_pool, mk.lse_pool, mk.merge, floor=cpu)
 
 
 def _marker_cpu(mk, d: Tensor) -> Tensor:

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from ._errors import FoPASMError
 from ._impl import standard_ops
-from ._ops import ChannelPool
+from ._ops import _EXP_FLOOR, ChannelPool
 
 __all__ = ["angular_marker", "avg_lowpass", "check_kernel", "check_views", "subspace_loss"]
 
@@ -67,6 +67,32 @@ def avg_lowpass(x: Tensor, kernel_size: int) -> Tensor:
     return y.unflatten(0, lead) if x.dim() > 4 else y
 
 
+def _pooled_marker(d: Tensor, dim: int, tau: float, mean_pool: bool, lse_pool: bool, merge: str,
+                  floor: bool = False) -> Tensor:
+    """Phi from ``D = X_s - X_c`` in standard operators, pooled over the channels at ``dim`` (kept, size 1 or 2).
+
+    ``A = mean_c D`` and ``P = tau logsumexp_c(D / tau)``, the log-sum-exp in float32 for float16 ``D``
+    (``D / tau`` overflows it for ``|D| > 4.6e3``); the result in ``D``'s dtype. ``floor``: first raise every
+    ``D / tau`` to at least ``e^-80`` below its row's largest (in place, outside autograd), so that ``exp`` never
+    computes a subnormal result, slow on x86; a floored term's gradient, its softmax weight, is below ``e^-80``
+    either way.
+    """
+    lse = None
+    if lse_pool:
+        scaled = (d.float() if d.dtype == torch.float16 else d) * (1.0 / tau)
+        if floor:
+            with torch.no_grad():
+                torch.maximum(scaled, scaled.amax(dim=dim, keepdim=True).add_(_EXP_FLOOR), out=scaled)
+        lse = torch.logsumexp(scaled, dim=dim, keepdim=True)
+    mean = d.mean(dim=dim, keepdim=True) if mean_pool else None
+    if lse is None:
+        return mean
+    if mean is not None and merge == "add":
+        return torch.add(mean, lse, alpha=tau).to(d.dtype)  # A + P in one step
+    lse = (lse * tau).to(d.dtype)
+    return lse if mean is None else torch.cat([mean, lse], dim=dim)
+
+
 def angular_marker(
     center: Tensor,
     aux: Tensor,
@@ -115,15 +141,7 @@ def angular_marker(
         raise FoPASMError("the marker needs at least one pooling: got mean_pool=False and lse_pool=False")
     check_views(center, aux)
     if standard_ops():  # fopasm.impl("autograd"), torch.func: standard operators, differentiable to any order
-        d = avg_lowpass(aux - center.unsqueeze(1), lowpass)
-        lse = None
-        if lse_pool:  # in float32 for float16 maps, whose D / tau overflows for |D| > 4.6e3
-            wide = d.float() if d.dtype == torch.float16 else d
-            lse = (torch.logsumexp(wide * (1.0 / tau), dim=2, keepdim=True) * tau).to(d.dtype)
-        mean = d.mean(dim=2, keepdim=True) if mean_pool else None
-        if mean is None or lse is None:
-            return lse if mean is None else mean
-        return mean + lse if merge == "add" else torch.cat([mean, lse], dim=2)
+        return _pooled_marker(avg_lowpass(aux - center.unsqueeze(1), lowpass), 2, tau, mean_pool, lse_pool, merge)
     if lowpass > 1:
         x, x1 = avg_lowpass(aux - center.unsqueeze(1), lowpass).flatten(-2), None
     else:  # D = X_s - X_c is formed inside the pooling and never kept for backward
