@@ -148,7 +148,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         return {}
     if args.warmup is None:
         args.warmup = (script.SYNTHETIC["warmup"] if args.synthetic
-                       else script.REAL["warmup_epochs"] * max(1, len(train) // runtime.world_size // args.batch_size))
+                       else script.REAL["warmup_epochs"] * engine.steps_per_epoch(len(train), args, runtime))
     random.seed(args.seed)
     np.random.seed(args.seed)
     _paired_augmentation(train, args.seed)

@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     train_set, val_set, num_classes = build_datasets(args, runtime)
     if args.warmup is None:  # real recipe: 10 epochs of warm-up
         args.warmup = (SYNTHETIC["warmup"] if args.synthetic
-                       else REAL["warmup_epochs"] * max(1, len(train_set) // runtime.world_size // args.batch_size))
+                       else REAL["warmup_epochs"] * engine.steps_per_epoch(len(train_set), args, runtime))
     random.seed(args.seed)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)

@@ -11,11 +11,13 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 import train_lfx_dutlf
 import train_lfx_urbanlf
+from lfx import engine
 from lfx.engine import NonFiniteLossError, build_optimizer, warmup_poly
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -79,6 +81,59 @@ def test_checkpoints_metrics_and_figures(tmp_path, cache):
     assert summary["steps"] == 3 and summary["seconds"] > 0
     assert summary["mIoU"] == pytest.approx(records[-1]["mIoU"])
     assert 0 < summary["chance_mIoU"] < 100
+
+
+def test_accumulate_steps_once_per_n_batches_and_resumes_exactly(tmp_path, cache):
+    """``--accumulate 2`` at batch 1: 3 optimizer steps an epoch of 6 samples (AdamW's step count and the
+    schedule count them), and a run stopped after 2 steps resumes to the same weights as one that ran on.
+    At 64x64 (32x32 leaves one pixel at stage 4, where BatchNorm cannot train on one sample)."""
+    flags = ["--batch-size", "1", "--accumulate", "2", "--size", "64", "64"]
+    seg(tmp_path / "full", cache, *flags, "--max-steps", "4")
+    seg(tmp_path / "split", cache, *flags, "--max-steps", "2")
+    seg(tmp_path / "split", cache, *flags, "--max-steps", "4", "--resume")
+    full = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "split" / "last.pt", weights_only=True)
+    assert (full["step"], full["epoch"], full["epoch_step"]) == (4, 1, 1)
+    assert full["scheduler"]["last_epoch"] == 4 and full["config"]["accumulate"] == 2
+    assert {float(s["step"]) for s in full["optimizer"]["state"].values()} == {4.0}
+    for name, value in full["model"].items():
+        assert torch.equal(value, resumed["model"][name]), name
+    # a different --accumulate is a different run
+    with pytest.raises(ValueError, match="accumulate: saved 2 vs now 1"):
+        seg(tmp_path / "split", cache, "--batch-size", "1", "--size", "64", "64", "--max-steps", "5", "--resume")
+
+
+class _PixelClassifier(torch.nn.Module):
+    """A 1x1 convolution on the center view: no BatchNorm and no dropout, so what a sample adds to the
+    gradient does not depend on the batch it comes in."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.conv = torch.nn.Conv2d(3, 2, 1)
+
+    def forward(self, views, need_loss=True):
+        return SimpleNamespace(logits=self.conv(views[:, 0]), reg_loss=views.new_zeros(()))
+
+
+def test_accumulated_gradients_are_those_of_the_whole_batch(tmp_path, cache):
+    """Two batches of 1 accumulated give the gradient of one batch of 2 (the mean of the losses, every
+    pixel labelled here), so the same gradient norms and the same weights after two AdamW steps."""
+    runs = {}
+    for name, flags in {"batch2": ["--batch-size", "2"], "accum2": ["--batch-size", "1", "--accumulate", "2"]}.items():
+        args = train_lfx_urbanlf.parse_args([*TINY, *flags, "--max-steps", "2", "--warmup", "0", "--num-figures", "0",
+                                             "--out", str(tmp_path / name), "--data-cache", str(cache)])
+        runtime = engine.setup_runtime("cpu", "off")
+        train_set, val_set, _ = train_lfx_urbanlf.build_datasets(args, runtime)
+        model = _PixelClassifier()
+        engine.fit(args, model, train_set, val_set, train_lfx_urbanlf.SegTask(2, 0), runtime)
+        record = json.loads((tmp_path / name / "metrics.jsonl").read_text().splitlines()[-1])
+        runs[name] = record, model.conv.weight.detach().clone()
+    (rec_b, w_b), (rec_a, w_a) = runs["batch2"], runs["accum2"]
+    assert rec_a["step"] == rec_b["step"] == 2
+    assert rec_a["grad_norm"] == pytest.approx(rec_b["grad_norm"], rel=1e-5)
+    assert (w_b - _PixelClassifier().conv.weight).abs().max() > 1e-3  # the steps moved the weights
+    torch.testing.assert_close(w_a, w_b, rtol=0, atol=1e-6)
 
 
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path, cache, monkeypatch):
@@ -166,18 +221,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
-def test_torchrun_two_processes_gloo(tmp_path, cache, compiled):
+@pytest.mark.parametrize("mode", ["eager", "compile", "accumulate"])
+def test_torchrun_two_processes_gloo(tmp_path, cache, mode):
     """Two processes (gloo) train one model; with ``--compile`` (aot_eager) the DDP module goes through
-    torch.compile (Dynamo splits its graph at DDP's gradient buckets)."""
+    torch.compile (Dynamo splits its graph at DDP's gradient buckets); with ``--accumulate 2`` DDP averages
+    the gradients in the second batch's backward only (``no_sync`` in the first), 2 epochs of one step."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    extra = {"eager": [], "compile": ["--compile", "aot_eager"], "accumulate": ["--accumulate", "2", "--epochs", "2"]}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
            str(EXAMPLES / "train_lfx_urbanlf.py"), "--size", "32", "32", "--num-samples", "8", "--batch-size", "2",
            "--epochs", "1", "--max-steps", "2", "--num-figures", "1", "--device", "cpu",
-           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache), *(["--compile", "aot_eager"] if compiled else [])]
+           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache), *extra[mode]]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert ("training through torch.compile (backend aot_eager)" in proc.stdout) == compiled
+    assert ("training through torch.compile (backend aot_eager)" in proc.stdout) == (mode == "compile")
     ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)
     assert ckpt["config"]["world_size"] == 2 and ckpt["step"] == 2
     assert "mIoU" in json.loads((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])

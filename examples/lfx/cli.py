@@ -105,7 +105,11 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--epochs", type=int, default=None, help="training epochs (the schedule spans all of them)")
     g.add_argument("--max-steps", type=int, default=None,
                    help="stop after this many optimizer steps in all (smoke tests; the schedule still spans --epochs)")
-    g.add_argument("--batch-size", type=int, default=None, help="samples per step per process")
+    g.add_argument("--batch-size", type=int, default=None, help="samples per batch per process")
+    g.add_argument("--accumulate", type=int, default=1, metavar="N",
+                   help="one optimizer step every N batches, their gradients summed (each loss / N): the effective "
+                        "batch is N x --batch-size x processes (the paper's 4 GPUs x 1 on one GPU: --batch-size 1 "
+                        "--accumulate 4); the schedule, --max-steps and --warmup count optimizer steps")
     g.add_argument("--lr", type=float, default=None, help="AdamW learning rate")
     g.add_argument("--weight-decay", type=float, default=0.01, help="AdamW weight decay (never on 1-D parameters)")
     g.add_argument("--warmup", type=int, default=None, help="linear warm-up iterations before the poly decay")
@@ -140,7 +144,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
                      "transformers file or save_pretrained folder)")
     if args.resume not in (None, "auto") and not Path(args.resume).is_file():
         parser.error(f"--resume {args.resume} is not a file; expected a last.pt/best.pt of an earlier run")
-    for name in ("epochs", "batch_size", "eval_every", "num_samples", "max_steps"):
+    for name in ("epochs", "batch_size", "eval_every", "num_samples", "max_steps", "accumulate"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")

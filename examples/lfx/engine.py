@@ -14,6 +14,7 @@ A script supplies a :class:`Task` (loss, evaluation, figures) and calls :func:`f
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,7 @@ __all__ = [
     "report",
     "scene_tag",
     "setup_runtime",
+    "steps_per_epoch",
     "synthetic_root",
     "tag_title",
     "warmup_poly",
@@ -77,7 +79,10 @@ RUN_KEYS = (
     "model", "variant", "views", "epochs", "batch_size", "lr", "weight_decay", "warmup", "seed",
     "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
     "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext", "gamma_warmup",
+    "accumulate",
 )
+#: What a run key meant in checkpoints written before it existed.
+RUN_KEY_DEFAULTS = {"accumulate": 1}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -164,6 +169,7 @@ def _run_config(args: argparse.Namespace, runtime: Runtime) -> dict[str, Any]:
 
 
 def _check_resume_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> None:
+    saved = {**RUN_KEY_DEFAULTS, **saved}
     diff = {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
     if diff:
         listed = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in diff.items())
@@ -222,10 +228,13 @@ def fit(
                               persistent_workers=False)
     val_loader = DataLoader(val_set, batch_size=1, sampler=ShardSampler(len(val_set), runtime),
                             num_workers=args.workers, generator=torch.Generator())
-    iters = len(sampler.base) // args.batch_size  # per rank: DistributedSampler pads to ceil(N / world)
+    accumulate = getattr(args, "accumulate", 1) or 1
+    per_step = args.batch_size * accumulate  # samples per optimizer step per rank
+    iters = len(sampler.base) // per_step  # optimizer steps per epoch; DistributedSampler pads to ceil(N / world)
     if iters == 0:
         raise ValueError(f"the training split has {len(train_set)} samples, fewer than --batch-size "
-                         f"{args.batch_size} x {runtime.world_size} processes; lower --batch-size")
+                         f"{args.batch_size} x --accumulate {accumulate} x {runtime.world_size} processes; lower "
+                         "--batch-size or --accumulate")
     total = args.epochs * iters
     stop = min(total, args.max_steps) if args.max_steps else total
 
@@ -267,7 +276,7 @@ def fit(
     figures: list[Path] = []
     record: dict[str, Any] = {}
     while state.step < stop:
-        sampler.set_epoch(state.epoch, skip=state.epoch_step * args.batch_size)
+        sampler.set_epoch(state.epoch, skip=state.epoch_step * per_step)
         loader_gen.manual_seed(args.seed * 100003 + state.epoch)
         net.train()
         sums = {"loss": 0.0, "task": 0.0, "reg": 0.0}
@@ -275,15 +284,31 @@ def fit(
         n, t0 = 0, time.time()
         bar = tqdm(total=iters, initial=state.epoch_step, desc=f"epoch {state.epoch + 1}/{args.epochs}",
                    disable=not runtime.is_main, dynamic_ncols=True, leave=False)
-        for batch in train_loader:
+        for micro, batch in enumerate(train_loader):
+            if micro % accumulate == 0 and state.epoch_step >= iters:
+                break  # the epoch's last batches, fewer than --accumulate: no step of their own
+            last_micro = micro % accumulate == accumulate - 1
             batch = _move(batch, runtime.device)
-            with runtime.autocast():
-                output = net(batch["views"])
-            task_loss = task.loss(output.logits.float(), batch)
-            loss = task_loss + output.reg_loss.float()
-            _check_finite(loss, state, iters, out, runtime)
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
+            # DDP averages the gradients once per step, in the backward of its last batch (not under
+            # torch.compile, whose graph of the DDP module is traced with its synchronisation)
+            sync = contextlib.nullcontext() if last_micro or not isinstance(net, DistributedDataParallel) else net.no_sync()
+            with sync:
+                with runtime.autocast():
+                    output = net(batch["views"])
+                task_loss = task.loss(output.logits.float(), batch)
+                loss = task_loss + output.reg_loss.float()
+                _check_finite(loss, state, iters, out, runtime)
+                if micro % accumulate == 0:
+                    optimizer.zero_grad(set_to_none=True)
+                # the mean of the step's batch losses: what one batch --accumulate times as large gives (but for
+                # BatchNorm's statistics and a loss averaged over unequal numbers of labelled pixels)
+                scaler.scale(loss / accumulate if accumulate > 1 else loss).backward()
+            n += 1
+            sums["loss"] += float(loss.detach())
+            sums["task"] += float(task_loss.detach())
+            sums["reg"] += float(output.reg_loss.detach())
+            if not last_micro:
+                continue
             grads.add(scaler.get_scale() if scaler.is_enabled() else 1.0)
             if args.clip_grad > 0:
                 scaler.unscale_(optimizer)
@@ -293,10 +318,6 @@ def fit(
             scheduler.step()
             state.step += 1
             state.epoch_step += 1
-            n += 1
-            sums["loss"] += float(loss.detach())
-            sums["task"] += float(task_loss.detach())
-            sums["reg"] += float(output.reg_loss.detach())
             bar.update(1)
             bar.set_postfix(loss=f"{sums['loss'] / n:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
             if state.step >= stop:
@@ -340,6 +361,11 @@ def fit(
             "figures": figures, "record": record}
 
 
+def steps_per_epoch(num_samples: int, args: argparse.Namespace, runtime: Runtime) -> int:
+    """Optimizer steps per process in an epoch of ``num_samples`` (at least 1): a recipe's warm-up in epochs, in steps."""
+    return max(1, num_samples // runtime.world_size // (args.batch_size * (getattr(args, "accumulate", 1) or 1)))
+
+
 def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtime: Runtime) -> None:
     bad = (~torch.isfinite(loss.detach())).to(torch.float32).reshape(1)
     if runtime.distributed:  # every rank must stop together, or the others hang in the next all-reduce
@@ -347,7 +373,7 @@ def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtim
     if bad.item() > 0:
         raise NonFiniteLossError(
             f"non-finite loss ({float(loss.detach())}) at step {state.step + 1} (epoch {state.epoch + 1}, "
-            f"batch {state.epoch_step + 1} of {iters}); the step was not applied and {out / 'last.pt'} "
+            f"its step {state.epoch_step + 1} of {iters}); the step was not applied and {out / 'last.pt'} "
             "was left as it was. Lower --lr, add --clip-grad, or turn --amp off")
 
 
