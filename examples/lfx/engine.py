@@ -190,7 +190,8 @@ def fit(
 
     Args:
         args: parsed flags (see :func:`add_common_args`), with the recipe filled in: ``epochs``,
-            ``batch_size``, ``lr``, ``warmup`` and ``out`` set.
+            ``batch_size``, ``lr``, ``warmup`` and ``out`` set; ``accumulate`` (default 1) and ``compile``
+            (default None) where present.
         model: the unwrapped model, on CPU; it is moved and, with several processes, wrapped in DDP.
         train_set, val_set: datasets of dicts with ``views (S, 3, H, W)`` and the task's targets.
         task: the loss, evaluation and figures.
@@ -289,8 +290,8 @@ def fit(
                 break  # the epoch's last batches, fewer than --accumulate: no step of their own
             last_micro = micro % accumulate == accumulate - 1
             batch = _move(batch, runtime.device)
-            # DDP averages the gradients once per step, in the backward of its last batch (not under
-            # torch.compile, whose graph of the DDP module is traced with its synchronisation)
+            # DDP averages the gradients once per step, in the backward of its last batch (under --compile the
+            # compiled DDP module synchronises in every batch's backward: the same sum, more communication)
             sync = contextlib.nullcontext() if last_micro or not isinstance(net, DistributedDataParallel) else net.no_sync()
             with sync:
                 with runtime.autocast():
