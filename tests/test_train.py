@@ -136,6 +136,47 @@ def test_accumulated_gradients_are_those_of_the_whole_batch(tmp_path, cache):
     torch.testing.assert_close(w_a, w_b, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("foreach", [True, False], ids=["get_total_norm", "per-tensor"])
+def test_gradient_log_means_are_the_gradients_norms(monkeypatch, foreach):
+    """``metrics.jsonl``'s gradient norms: the 2-norm of every gradient together, of each FoP-ASM block's
+    but gamma's, and |dL/dgamma|, each step's divided by its loss scale, averaged over the steps; through
+    ``get_total_norm``'s foreach kernels and the per-tensor float64 fallback of PyTorch before 2.6."""
+    import lfx.gradlog
+    import torch.nn.functional as F
+    from fopasm import FoPASM
+    from lfx.models import build_lfx
+
+    if not foreach:
+        monkeypatch.setattr(lfx.gradlog, "_TOTAL_NORM", None)
+    torch.manual_seed(0)
+    model = build_lfx("seg", "b0", num_views=5, num_classes=2)
+    for block in model.modules():
+        if isinstance(block, FoPASM):
+            with torch.no_grad():
+                block.gamma.fill_(0.5)  # the blocks' other weights get gradients
+    log = lfx.gradlog.GradientLog(model)
+    want = []
+    for step, scale in enumerate((1.0, 4.0)):
+        x, t = torch.randn(2, 5, 3, 64, 64), torch.randint(0, 2, (2, 64, 64))
+        model.zero_grad(set_to_none=True)
+        out = model(x)
+        ((F.cross_entropy(out.logits, t) + out.reg_loss) * scale).backward()
+        log.add(scale)
+
+        def norm(params):
+            return sum(float(p.grad.double().pow(2).sum()) for p in params if p.grad is not None) ** 0.5 / scale
+
+        blocks = [model.fopasm[str(k)] for k in range(4)]
+        want.append([norm(model.parameters()), *(norm([p for p in b.parameters() if p is not b.gamma]) for b in blocks),
+                     *(abs(float(b.gamma.grad)) / scale for b in blocks)])
+    got = log.summary()
+    mean = [sum(col) / 2 for col in zip(*want)]
+    assert got["grad_norm"] == pytest.approx(mean[0], rel=1e-5)
+    assert got["fopasm_grad_norm"] == pytest.approx(mean[1:5], rel=1e-5)
+    assert got["gamma_grad"] == pytest.approx(mean[5:9], rel=1e-5)
+    assert min(mean[1:5]) > 0
+
+
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(tmp_path, cache, monkeypatch):
     seg(tmp_path, cache, "--max-steps", "2")
     before = digest(tmp_path / "last.pt")

@@ -10,6 +10,9 @@ from torch import Tensor, nn
 
 __all__ = ["GradientLog"]
 
+#: ``torch.nn.utils.get_total_norm`` (PyTorch 2.6 and later), else None.
+_TOTAL_NORM = getattr(torch.nn.utils, "get_total_norm", None)
+
 
 class GradientLog:
     """Per-epoch means of the gradient norms that explain gamma's dynamics.
@@ -32,8 +35,17 @@ class GradientLog:
 
     @staticmethod
     def _norm(params: Sequence[nn.Parameter]) -> Tensor:
-        norms = [p.grad.detach().double().norm() for p in params if p.grad is not None]
-        return torch.linalg.vector_norm(torch.stack(norms)) if norms else torch.zeros((), dtype=torch.float64)
+        """The 2-norm of the parameters' gradients together (0 without any), float64.
+
+        One foreach kernel over the gradients where PyTorch has ``get_total_norm`` (2.6 and later): per tensor
+        and in float64 the 541 gradients of LFX-B0 took 13.6 ms a step here, 4% of its training step.
+        """
+        grads = [p.grad.detach() for p in params if p.grad is not None]
+        if not grads:
+            return torch.zeros((), dtype=torch.float64)
+        if _TOTAL_NORM is not None:
+            return _TOTAL_NORM(grads).double()
+        return torch.linalg.vector_norm(torch.stack([g.double().norm() for g in grads]))
 
     def add(self, scale: float) -> None:
         """Record this step's gradients (call after ``backward``; ``scale`` is the AMP loss scale)."""
