@@ -229,7 +229,7 @@ def fit(
                               persistent_workers=False)
     val_loader = DataLoader(val_set, batch_size=1, sampler=ShardSampler(len(val_set), runtime),
                             num_workers=args.workers, generator=torch.Generator())
-    accumulate = getattr(args, "accumulate", 1) or 1
+    accumulate = _accumulate(args)
     per_step = args.batch_size * accumulate  # samples per optimizer step per rank
     iters = len(sampler.base) // per_step  # optimizer steps per epoch; DistributedSampler pads to ceil(N / world)
     if iters == 0:
@@ -286,9 +286,9 @@ def fit(
         bar = tqdm(total=iters, initial=state.epoch_step, desc=f"epoch {state.epoch + 1}/{args.epochs}",
                    disable=not runtime.is_main, dynamic_ncols=True, leave=False)
         for micro, batch in enumerate(train_loader):
-            if micro % accumulate == 0 and state.epoch_step >= iters:
+            first_micro, last_micro = micro % accumulate == 0, micro % accumulate == accumulate - 1
+            if first_micro and state.epoch_step >= iters:
                 break  # the epoch's last batches, fewer than --accumulate: no step of their own
-            last_micro = micro % accumulate == accumulate - 1
             batch = _move(batch, runtime.device)
             # DDP averages the gradients once per step, in the backward of its last batch (under --compile the
             # compiled DDP module synchronises in every batch's backward: the same sum, more communication)
@@ -299,7 +299,7 @@ def fit(
                 task_loss = task.loss(output.logits.float(), batch)
                 loss = task_loss + output.reg_loss.float()
                 _check_finite(loss, state, iters, out, runtime)
-                if micro % accumulate == 0:
+                if first_micro:
                     optimizer.zero_grad(set_to_none=True)
                 # the mean of the step's batch losses: what one batch --accumulate times as large gives (but for
                 # BatchNorm's statistics and a loss averaged over unequal numbers of labelled pixels)
@@ -364,7 +364,12 @@ def fit(
 
 def steps_per_epoch(num_samples: int, args: argparse.Namespace, runtime: Runtime) -> int:
     """Optimizer steps per process in an epoch of ``num_samples`` (at least 1): a recipe's warm-up in epochs, in steps."""
-    return max(1, num_samples // runtime.world_size // (args.batch_size * (getattr(args, "accumulate", 1) or 1)))
+    return max(1, num_samples // runtime.world_size // (args.batch_size * _accumulate(args)))
+
+
+def _accumulate(args: argparse.Namespace) -> int:
+    """Batches per optimizer step: ``--accumulate``, 1 where a caller's flags have none."""
+    return getattr(args, "accumulate", 1) or 1
 
 
 def _check_finite(loss: Tensor, state: TrainState, iters: int, out: Path, runtime: Runtime) -> None:
