@@ -313,11 +313,28 @@ def small() -> LFX:
         (torch.randn(1, 1, 3, 64, 64), ValueError, "S >= 2"),
         (torch.zeros(1, 5, 3, 64, 64, dtype=torch.uint8), TypeError, "floating"),
         (torch.randn(1, 5, 3, 16, 64), ValueError, "H=16 is too small"),
+        (torch.randn(1, 5, 3, 32, 32), ValueError, "one value per channel at stage 4"),
     ],
 )
 def test_bad_views_raise(small: LFX, x: torch.Tensor, error: type, match: str) -> None:
     with pytest.raises(error, match=match):
         small(x)
+
+
+def test_one_pixel_at_stage_four_is_refused_only_where_batchnorm_trains() -> None:
+    x = torch.randn(1, 5, 3, 32, 32)
+    model = build_lfx("seg", "b0", num_views=5, num_classes=2)
+    with pytest.raises(ValueError, match="batch of 2 or more"):
+        model.train()(x)
+    with torch.no_grad():
+        assert model.eval()(x).logits.shape == (1, 2, 32, 32)  # BatchNorm in eval mode takes one value
+    model.train()
+    for m in model.modules():  # BatchNorm frozen (its statistics kept): the rest trains on one sample
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+    model(x).logits.sum().backward()
+    model.train()(torch.randn(1, 5, 3, 33, 32))  # ceil(33/32) = 2 rows at stage 4
+    build_lfx("seg", "b0", num_views=5, num_classes=2, center_only=True).train()(x)  # MiT has no BatchNorm
 
 
 @pytest.mark.parametrize(

@@ -221,6 +221,22 @@ class LFX(nn.Module):
                     f"views {name}={size} is too small for MiT's spatial-reduction attention "
                     f"(stage maps {_stage_sizes(size)}, ratios {MIT_SR_RATIOS}); use {name} >= 29"
                 )
+        last = _stage_sizes(h)[-1] * _stage_sizes(w)[-1]
+        if views.shape[0] * last == 1 and self._trains_batchnorm():
+            # PyTorch's own error names neither the stage nor what to change
+            raise FoPASMError(
+                f"views of shape {tuple(views.shape)} give one value per channel at stage 4 (1x1 maps, batch "
+                f"{views.shape[0]}), and BatchNorm in training mode needs more than one: train with a batch of "
+                f"2 or more, or views with H or W above 32 pixels (the stage-4 maps are ceil(H/32) x ceil(W/32))"
+            )
+
+    def _trains_batchnorm(self) -> bool:
+        """Whether a BatchNorm layer at stage 4 (PPX's, FFM's, ...) is in training mode."""
+        if self.center_only:  # MiT has none, the head runs at stage 1's size
+            return False
+        stage4 = [mods[3] for name in ("hub", "ppx", "aux_norm", "frm", "ffm")
+                  if (mods := getattr(self, name, None)) is not None]
+        return any(isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training for s in stage4 for m in s.modules())
 
     def _restore(self, weighted: Tensor, fused: Tensor) -> Tensor:
         """Step 6 of §3.2: each view's next input is its hub-weighted map plus the rectified fused map."""
