@@ -31,7 +31,8 @@ from fopasm import FoPASM, FoPASMError
 from .cmnext import ChannelLayerNorm, PatchEmbedParallel, PerViewLayerNorm, PPXBlock, SelfQueryHub
 from .fusion import FFM, FRM
 from .head import MLPHead
-from .mit import MIT_HEADS, MIT_SR_RATIOS, build_mit, check_variant, load_mit_checkpoint, mit_stage
+from .mit import MIT_HEADS, build_mit, check_variant, load_mit_checkpoint, mit_stage
+from .view_checks import check_views
 
 __all__ = ["LFX", "LFXOutput", "build_lfx"]
 
@@ -44,14 +45,6 @@ class LFXOutput(NamedTuple):
 
     logits: Tensor  #: (b, num_classes, H, W) for "seg", (b, 1, H, W) for "sod", at the input size
     reg_loss: Tensor | None  #: 0-dim float32, the FoP-ASM subspace losses summed over stages (0 without FoP-ASM; None for need_loss=False)
-
-
-def _stage_sizes(size: int) -> list[int]:
-    """Map sizes of the four stages along one axis (kernel 7/stride 4/padding 3, then 3/2/1)."""
-    sizes = [(size - 1) // 4 + 1]
-    for _ in range(3):
-        sizes.append((sizes[-1] - 1) // 2 + 1)
-    return sizes
 
 
 class LFX(nn.Module):
@@ -188,56 +181,6 @@ class LFX(nn.Module):
             elif isinstance(mod, (ChannelLayerNorm, PerViewLayerNorm, SelfQueryHub)):
                 mod.reset_parameters()
 
-    def _check_views(self, views: Tensor) -> None:
-        if not isinstance(views, Tensor):
-            raise TypeError(f"views must be a tensor (b, S, 3, H, W), got {type(views).__name__}")
-        if views.dim() != 5:
-            hint = "; add the view axis with views.unsqueeze(1)" if views.dim() == 4 else ""
-            raise FoPASMError(
-                f"views must be (b, S, 3, H, W) with view 0 the center, got a {views.dim()}-d "
-                f"tensor of shape {tuple(views.shape)}{hint}"
-            )
-        if not views.is_floating_point():
-            raise TypeError(f"views must be floating point, got {views.dtype}")
-        _, s, c, h, w = views.shape
-        if c != 3:
-            raise FoPASMError(
-                f"views must have 3 (RGB) channels per view, got {c} in shape {tuple(views.shape)}"
-            )
-        if s < 1 or (not self.center_only and s < 2):
-            raise FoPASMError(
-                f"views has S={s} views; this model needs the center and at least one auxiliary "
-                f"view (S >= 2), or build it with center_only=True"
-            )
-        if not self.center_only and s - 1 > self.num_aux_views:
-            raise FoPASMError(
-                f"views has S-1={s - 1} auxiliary views, but the model was built for at most "
-                f"{self.num_aux_views} (num_views={self.num_aux_views + 1}); rebuild with "
-                f"num_views={s} or pass fewer views"
-            )
-        for name, size in (("H", h), ("W", w)):
-            if any(n < sr for n, sr in zip(_stage_sizes(size), MIT_SR_RATIOS)):
-                raise FoPASMError(
-                    f"views {name}={size} is too small for MiT's spatial-reduction attention "
-                    f"(stage maps {_stage_sizes(size)}, ratios {MIT_SR_RATIOS}); use {name} >= 29"
-                )
-        last = _stage_sizes(h)[-1] * _stage_sizes(w)[-1]
-        if views.shape[0] * last == 1 and self._trains_batchnorm():
-            # PyTorch's own error names neither the stage nor what to change
-            raise FoPASMError(
-                f"views of shape {tuple(views.shape)} give one value per channel at stage 4 (1x1 maps, batch "
-                f"{views.shape[0]}), and BatchNorm in training mode needs more than one: train with a batch of "
-                f"2 or more, or views with H or W above 32 pixels (the stage-4 maps are ceil(H/32) x ceil(W/32))"
-            )
-
-    def _trains_batchnorm(self) -> bool:
-        """Whether a BatchNorm layer at stage 4 (PPX's, FFM's, ...) is in training mode."""
-        if self.center_only:  # MiT has none, the head runs at stage 1's size
-            return False
-        stage4 = [mods[3] for name in ("hub", "ppx", "aux_norm", "frm", "ffm")
-                  if (mods := getattr(self, name, None)) is not None]
-        return any(isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training for s in stage4 for m in s.modules())
-
     def _restore(self, weighted: Tensor, fused: Tensor) -> Tensor:
         """Step 6 of §3.2: each view's next input is its hub-weighted map plus the rectified fused map."""
         if self.bug_compat:
@@ -262,7 +205,7 @@ class LFX(nn.Module):
             FoPASMError: wrong rank, channel count, number of views or a too small input.
             TypeError: not a floating-point tensor.
         """
-        self._check_views(views)
+        check_views(self, views)
         out_size = views.shape[-2:]
         reg_loss = views.new_zeros((), dtype=torch.float32) if need_loss else None
         x_cam, aux = views[:, 0], views[:, 1:]
