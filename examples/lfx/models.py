@@ -202,7 +202,8 @@ class LFX(nn.Module):
             :class:`LFXOutput`: ``logits (b, num_classes, H, W)`` and ``reg_loss`` (0-dim, or None).
 
         Raises:
-            FoPASMError: wrong rank, channel count, number of views or a too small input.
+            FoPASMError: wrong rank, channel count, number of views or a too small input, or one value
+                per channel at stage 4 while a BatchNorm there trains (:func:`lfx.view_checks.check_views`).
             TypeError: not a floating-point tensor.
         """
         check_views(self, views)
