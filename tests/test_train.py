@@ -209,6 +209,36 @@ def test_sod_script_runs(tmp_path, cache, representation):
     assert (tmp_path / "figures" / "curves.png").is_file()
 
 
+class _Draws(torch.utils.data.Dataset):
+    """Each sample one draw of torch's global RNG: what the augmentation draws its scale, crop and flip from."""
+
+    def __len__(self) -> int:
+        return 8
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return torch.rand(())
+
+
+def _epoch_draws(rank: int, epoch: int, seed: int = 0) -> list[float]:
+    runtime = engine.Runtime(torch.device("cpu"), rank, 2)
+    loader = engine.train_loader(_Draws(), runtime, seed, batch_size=2, workers=2)
+    engine.start_epoch(loader, runtime, seed, epoch)
+    return [round(float(v), 6) for batch in loader for v in batch]
+
+
+def test_workers_draw_each_ranks_own_augmentation_the_same_in_every_run():
+    """With DataLoader workers the augmentation comes from the workers' seeds: the same for a run's seed and
+    epoch, other for another epoch or seed, and each rank its own (seeded by run and epoch alone, worker k of
+    every rank drew the same scales, crops and flips)."""
+    first = _epoch_draws(rank=0, epoch=0)
+    assert len(first) == 4 and len(set(first)) == 4  # 4 samples a rank, two workers with seeds of their own
+    assert _epoch_draws(rank=0, epoch=0) == first
+    other_rank = _epoch_draws(rank=1, epoch=0)
+    assert not set(other_rank) & set(first)
+    assert not set(_epoch_draws(rank=0, epoch=1)) & set(first)
+    assert not set(_epoch_draws(rank=0, epoch=0, seed=1)) & set(first)
+
+
 def test_optimizer_groups_and_schedule():
     model = train_lfx_urbanlf.engine.build_model(
         train_lfx_urbanlf.parse_args(["--gamma-lr-mult", "10"]), "seg", num_views=3, num_classes=3)
@@ -262,13 +292,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("mode", ["eager", "compile", "accumulate"])
+@pytest.mark.parametrize("mode", ["eager", "compile", "accumulate", "workers"])
 def test_torchrun_two_processes_gloo(tmp_path, cache, mode):
     """Two processes (gloo) train one model; with ``--compile`` (aot_eager) the DDP module goes through
     torch.compile (Dynamo splits its graph at DDP's gradient buckets); with ``--accumulate 2`` DDP averages
-    the gradients in the second batch's backward only (``no_sync`` in the first), 2 epochs of one step."""
+    the gradients in the second batch's backward only (``no_sync`` in the first), 2 epochs of one step; with
+    ``--workers 1`` each rank loads its batches in a worker process of its own."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
-    extra = {"eager": [], "compile": ["--compile", "aot_eager"], "accumulate": ["--accumulate", "2", "--epochs", "2"]}
+    extra = {"eager": [], "compile": ["--compile", "aot_eager"], "accumulate": ["--accumulate", "2", "--epochs", "2"],
+             "workers": ["--workers", "1"]}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
            str(EXAMPLES / "train_lfx_urbanlf.py"), "--size", "32", "32", "--num-samples", "8", "--batch-size", "2",
            "--epochs", "1", "--max-steps", "2", "--num-figures", "1", "--device", "cpu",

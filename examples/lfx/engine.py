@@ -42,7 +42,7 @@ from .figures import (
 from .gradlog import GradientLog
 from .optim import _PolyFactor, build_optimizer, warmup_poly
 from .outputs import _scalars, figure_view, format_metrics, report, tag_title, write_summary
-from .runtime import ResumableSampler, Runtime, ShardSampler, setup_runtime
+from .runtime import ResumableSampler, Runtime, ShardSampler, setup_runtime, start_epoch, train_loader
 from .synthetic_cache import scene_tag, synthetic_root
 
 # The scripts' helpers live in small modules (cli, runtime, optim, checkpoint, outputs, gradlog,
@@ -67,9 +67,11 @@ __all__ = [
     "report",
     "scene_tag",
     "setup_runtime",
+    "start_epoch",
     "steps_per_epoch",
     "synthetic_root",
     "tag_title",
+    "train_loader",
     "warmup_poly",
     "write_summary",
 ]
@@ -222,11 +224,8 @@ def fit(
         if runtime.is_main:
             print(f"training through torch.compile (backend {args.compile}): the first step compiles the model")
 
-    sampler = ResumableSampler(train_set, runtime, args.seed)
-    loader_gen = torch.Generator()  # DataLoader draws worker seeds from here, not from the global RNG
-    train_loader = DataLoader(train_set, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
-                              drop_last=True, generator=loader_gen, pin_memory=runtime.device.type == "cuda",
-                              persistent_workers=False)
+    train = train_loader(train_set, runtime, args.seed, args.batch_size, args.workers)
+    sampler = train.sampler
     val_loader = DataLoader(val_set, batch_size=1, sampler=ShardSampler(len(val_set), runtime),
                             num_workers=args.workers, generator=torch.Generator())
     accumulate = _accumulate(args)
@@ -277,15 +276,14 @@ def fit(
     figures: list[Path] = []
     record: dict[str, Any] = {}
     while state.step < stop:
-        sampler.set_epoch(state.epoch, skip=state.epoch_step * per_step)
-        loader_gen.manual_seed(args.seed * 100003 + state.epoch)
+        start_epoch(train, runtime, args.seed, state.epoch, skip=state.epoch_step * per_step)
         net.train()
         sums = {"loss": 0.0, "task": 0.0, "reg": 0.0}
         grads = GradientLog(model)
         n, t0 = 0, time.time()
         bar = tqdm(total=iters, initial=state.epoch_step, desc=f"epoch {state.epoch + 1}/{args.epochs}",
                    disable=not runtime.is_main, dynamic_ncols=True, leave=False)
-        for micro, batch in enumerate(train_loader):
+        for micro, batch in enumerate(train):
             first_micro, last_micro = micro % accumulate == 0, micro % accumulate == accumulate - 1
             if first_micro and state.epoch_step >= iters:
                 break  # the epoch's last batches, fewer than --accumulate: no step of their own

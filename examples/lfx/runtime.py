@@ -1,5 +1,6 @@
-"""Where a training process runs: its device, rank and world size, the AMP settings, and samplers that
-shard the data across processes (``torchrun``: gloo on CPU, NCCL on GPU) and resume part-way into an epoch."""
+"""Where a training process runs: its device, rank and world size, the AMP settings, and the samplers and
+training loader that shard the data across processes (``torchrun``: gloo on CPU, NCCL on GPU), seed its
+workers per rank and epoch, and resume part-way into an epoch."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
-from torch.utils.data import Dataset, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-__all__ = ["ResumableSampler", "Runtime", "ShardSampler", "setup_runtime"]
+__all__ = ["ResumableSampler", "Runtime", "ShardSampler", "setup_runtime", "start_epoch", "train_loader"]
 
 
 @dataclass
@@ -113,3 +114,26 @@ class ShardSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return len(self.indices)
+
+
+def train_loader(train_set: Dataset, runtime: Runtime, seed: int, batch_size: int, workers: int) -> DataLoader:
+    """The training split's loader: this rank's shard, shuffled by ``seed + epoch`` (a :class:`ResumableSampler`,
+    ``loader.sampler``), whole batches only; call :func:`start_epoch` before each epoch."""
+    return DataLoader(train_set, batch_size=batch_size, sampler=ResumableSampler(train_set, runtime, seed),
+                      num_workers=workers, drop_last=True, generator=torch.Generator(),
+                      pin_memory=runtime.device.type == "cuda", persistent_workers=False)
+
+
+def start_epoch(loader: DataLoader, runtime: Runtime, seed: int, epoch: int, skip: int = 0) -> None:
+    """Set a :func:`train_loader` to ``epoch``: its order, the first ``skip`` samples passed over (a resumed
+    epoch), and the seeds of its workers.
+
+    DataLoader seeds worker ``k`` with ``base + k``, ``base`` drawn from the loader's generator, and the workers
+    draw the augmentation from torch's global RNG. The generator is seeded by ``seed``, ``epoch`` and the rank:
+    every run with the same ``--seed`` sees the same augmentation, each epoch other draws, and each rank its
+    own (as each rank's global RNG, which draws it with ``--workers 0``, is seeded apart). Seeded by run and
+    epoch alone, worker ``k`` of every rank would draw the same scales, crops and flips in lockstep.
+    """
+    loader.sampler.set_epoch(epoch, skip=skip)
+    # the CPU generator keeps a seed's low 32 bits only: the rank enters through an odd 32-bit multiplier
+    loader.generator.manual_seed((seed * 100003 + epoch + runtime.rank * 0x9E3779B1) & 0xFFFFFFFF)
