@@ -1,22 +1,36 @@
 """Checkpoints that survive a crash and load with ``torch.load(..., weights_only=True)``: atomic writes,
-the RNG states a resumed run needs to continue exactly, and what the model takes (:func:`inference_config`),
-which ``predict_lfx.py`` reads."""
+the RNG states a resumed run needs to continue exactly, the run's defining arguments that ``--resume`` checks
+(:data:`RUN_KEYS`), and what the model takes (:func:`inference_config`), which ``predict_lfx.py`` reads."""
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import random
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from .data.common import IMAGENET_MEAN, IMAGENET_STD
 
-__all__ = ["atomic_save", "inference_config", "load_checkpoint"]
+if TYPE_CHECKING:
+    from .runtime import Runtime
+
+__all__ = ["RUN_KEYS", "RUN_KEY_DEFAULTS", "atomic_save", "inference_config", "load_checkpoint"]
+
+# Arguments that define a run: resuming with a different value would not continue the same run.
+RUN_KEYS = (
+    "model", "variant", "views", "epochs", "batch_size", "lr", "weight_decay", "warmup", "seed",
+    "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
+    "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext", "gamma_warmup",
+    "accumulate",
+)
+#: What a run key meant in checkpoints written before it existed.
+RUN_KEY_DEFAULTS = {"accumulate": 1}
 
 
 def atomic_save(obj: dict[str, Any], path: Path) -> None:
@@ -121,3 +135,18 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, (tuple, list)):
         return [_jsonable(v) for v in value]
     return value
+
+
+def _run_config(args: argparse.Namespace, runtime: Runtime) -> dict[str, Any]:
+    cfg = {k: _jsonable(getattr(args, k, None)) for k in RUN_KEYS}
+    cfg["world_size"] = runtime.world_size
+    return cfg
+
+
+def _check_resume_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> None:
+    saved = {**RUN_KEY_DEFAULTS, **saved}
+    diff = {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
+    if diff:
+        listed = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in diff.items())
+        raise ValueError(f"--resume {path} was written by a different run ({listed}); pass the same flags "
+                         "(only --max-steps, --out, --device, --workers and --eval-every may change)")

@@ -29,7 +29,15 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from .checkpoint import _jsonable, _rng_state, _set_rng_state, atomic_save, inference_config, load_checkpoint
+from .checkpoint import (
+    _check_resume_config,
+    _rng_state,
+    _run_config,
+    _set_rng_state,
+    atomic_save,
+    inference_config,
+    load_checkpoint,
+)
 from .cli import add_common_args, check_args
 from .errors import NonFiniteLossError
 from .figures import (
@@ -75,17 +83,6 @@ __all__ = [
     "warmup_poly",
     "write_summary",
 ]
-
-# Arguments that define a run: resuming with a different value would not continue the same run.
-RUN_KEYS = (
-    "model", "variant", "views", "epochs", "batch_size", "lr", "weight_decay", "warmup", "seed",
-    "size", "gamma_init", "gamma_lr_mult", "reg_weight", "amp", "synthetic", "num_samples",
-    "data_seed", "representation", "world_size", "data_root", "pretrained", "released_cmnext", "gamma_warmup",
-    "accumulate",
-)
-#: What a run key meant in checkpoints written before it existed.
-RUN_KEY_DEFAULTS = {"accumulate": 1}
-
 
 # ---------------------------------------------------------------------------------------------------
 # The loop
@@ -162,21 +159,6 @@ class TrainState:
 
 def _move(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
-
-
-def _run_config(args: argparse.Namespace, runtime: Runtime) -> dict[str, Any]:
-    cfg = {k: _jsonable(getattr(args, k, None)) for k in RUN_KEYS}
-    cfg["world_size"] = runtime.world_size
-    return cfg
-
-
-def _check_resume_config(saved: dict[str, Any], current: dict[str, Any], path: Path) -> None:
-    saved = {**RUN_KEY_DEFAULTS, **saved}
-    diff = {k: (saved.get(k), v) for k, v in current.items() if saved.get(k) != v}
-    if diff:
-        listed = ", ".join(f"{k}: saved {a!r} vs now {b!r}" for k, (a, b) in diff.items())
-        raise ValueError(f"--resume {path} was written by a different run ({listed}); pass the same flags "
-                         "(only --max-steps, --out, --device, --workers and --eval-every may change)")
 
 
 def fit(
