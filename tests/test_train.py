@@ -313,6 +313,44 @@ def test_torchrun_two_processes_gloo(tmp_path, cache, mode):
     assert "mIoU" in json.loads((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()[-1])
 
 
+_BUFFERS_SCRIPT = """
+import sys
+import torch
+import train_lfx_urbanlf
+from lfx import engine
+
+args = train_lfx_urbanlf.parse_args(sys.argv[2:])
+runtime = engine.setup_runtime("cpu", "off")
+train_set, val_set, k = train_lfx_urbanlf.build_datasets(args, runtime)
+torch.manual_seed(0)
+model = engine.build_model(args, "seg", num_views=len(train_set.coords), num_classes=k)
+engine.fit(args, model, train_set, val_set, train_lfx_urbanlf.SegTask(k, 0), runtime)
+torch.save(dict(model.named_buffers()), f"{sys.argv[1]}/buffers{runtime.rank}.pt")
+"""
+
+
+def test_torchrun_ranks_evaluate_the_batchnorm_statistics_rank_0_saves(tmp_path, cache):
+    """Each rank updates BatchNorm's running statistics from its own batches (no SyncBatchNorm on the CPU):
+    before the ranks evaluate their shards, rank 0's are broadcast, so the metrics are those of the saved model."""
+    script = tmp_path / "fit_and_dump.py"
+    script.write_text(_BUFFERS_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": "",
+           "PYTHONPATH": os.pathsep.join([str(EXAMPLES), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={free_port()}",
+           str(script), str(tmp_path), "--size", "32", "32", "--num-samples", "8", "--batch-size", "2",
+           "--epochs", "1", "--max-steps", "2", "--warmup", "0", "--num-figures", "0", "--device", "cpu",
+           "--out", str(tmp_path / "ddp"), "--data-cache", str(cache)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rank0, rank1 = (torch.load(tmp_path / f"buffers{r}.pt", weights_only=True) for r in (0, 1))
+    means = [k for k in rank0 if k.endswith("running_mean")]
+    assert means and rank0.keys() == rank1.keys()
+    for key in rank0:
+        torch.testing.assert_close(rank1[key], rank0[key], rtol=0, atol=0, msg=key)
+    saved = torch.load(tmp_path / "ddp" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(saved[k], rank0[k]) for k in means)  # and they are the checkpoint's
+
+
 def test_compile_trains_through_torch_compile_and_its_checkpoint_resumes_eagerly(tmp_path, cache, fresh_dynamo):
     """``--compile`` (backend aot_eager: Dynamo and AOT autograd, eager kernels; inductor's C++ builds take
     minutes here) runs the training steps through torch.compile: Dynamo captures the model, the first step's

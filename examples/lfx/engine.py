@@ -50,7 +50,15 @@ from .figures import (
 from .gradlog import GradientLog
 from .optim import _PolyFactor, build_optimizer, warmup_poly
 from .outputs import _scalars, figure_view, format_metrics, report, tag_title, write_summary
-from .runtime import ResumableSampler, Runtime, ShardSampler, setup_runtime, start_epoch, train_loader
+from .runtime import (
+    ResumableSampler,
+    Runtime,
+    ShardSampler,
+    broadcast_buffers,
+    setup_runtime,
+    start_epoch,
+    train_loader,
+)
 from .synthetic_cache import scene_tag, synthetic_root
 
 # The scripts' helpers live in small modules (cli, runtime, optim, checkpoint, outputs, gradlog,
@@ -312,6 +320,8 @@ def fit(
                   "gammas": model.gammas() if hasattr(model, "gammas") else None, **grads.summary(),
                   "epoch_time_s": round(time.time() - t0, 2)}
         if last or (epoch_done and (state.epoch + 1) % args.eval_every == 0):
+            if runtime.distributed:
+                broadcast_buffers(model)
             state.last_metrics = task.evaluate(model, val_loader, runtime)
             record.update(_scalars(state.last_metrics))
             if runtime.is_main and getattr(args, "num_figures", 1) > 0:

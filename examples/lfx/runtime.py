@@ -12,7 +12,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-__all__ = ["ResumableSampler", "Runtime", "ShardSampler", "setup_runtime", "start_epoch", "train_loader"]
+__all__ = ["ResumableSampler", "Runtime", "ShardSampler", "broadcast_buffers", "setup_runtime", "start_epoch",
+           "train_loader"]
 
 
 @dataclass
@@ -137,3 +138,14 @@ def start_epoch(loader: DataLoader, runtime: Runtime, seed: int, epoch: int, ski
     loader.sampler.set_epoch(epoch, skip=skip)
     # the CPU generator keeps a seed's low 32 bits only: the rank enters through an odd 32-bit multiplier
     loader.generator.manual_seed((seed * 100003 + epoch + runtime.rank * 0x9E3779B1) & 0xFFFFFFFF)
+
+
+def broadcast_buffers(model: torch.nn.Module) -> None:
+    """Rank 0's buffers (BatchNorm's running statistics) to every rank of the default group, in place.
+
+    Call it before the ranks evaluate their shards, so that every rank scores the model rank 0 saves: in each
+    training forward DDP broadcasts the buffers first, and then every rank updates them from its own batch
+    (SyncBatchNorm, which the CUDA runs take, keeps them equal; the CPU's gloo runs have none).
+    """
+    for buf in model.buffers():
+        dist.broadcast(buf, src=0)
