@@ -65,13 +65,14 @@ def check_views(model: nn.Module, views: Tensor) -> None:
             f"{model.num_aux_views} (num_views={model.num_aux_views + 1}); rebuild with "
             f"num_views={s} or pass fewer views"
         )
+    maps = {"H": stage_sizes(h), "W": stage_sizes(w)}
     for name, size in (("H", h), ("W", w)):
-        if any(n < sr for n, sr in zip(stage_sizes(size), MIT_SR_RATIOS)):
+        if any(n < sr for n, sr in zip(maps[name], MIT_SR_RATIOS)):
             raise FoPASMError(
                 f"views {name}={size} is too small for MiT's spatial-reduction attention "
-                f"(stage maps {stage_sizes(size)}, ratios {MIT_SR_RATIOS}); use {name} >= 29"
+                f"(stage maps {maps[name]}, ratios {MIT_SR_RATIOS}); use {name} >= 29"
             )
-    if b * stage_sizes(h)[-1] * stage_sizes(w)[-1] == 1 and _trains_stage4_batchnorm(model):
+    if b * maps["H"][-1] * maps["W"][-1] == 1 and _trains_stage4_batchnorm(model):
         # PyTorch's own error ("Expected more than 1 value per channel") names neither the stage nor the remedy
         raise FoPASMError(
             f"views of shape {tuple(views.shape)} give one value per channel at stage 4 (1x1 maps, batch "
