@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
+from lfx.memory import dry_run
 from lfx.metrics import SODMetrics, prepare_sod_prediction
 from lfx.scenes import SOD_SCENES, describe
 from lfx.synthetic import write_dutlf
@@ -177,6 +178,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    if args.dry_run:
+        return {"dry_run": dry_run(args, "sod", args.views, None, SODTask().loss, "mask", torch.float32)}
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, test_set, num_views = build_datasets(args, runtime)
     if args.warmup is None:

@@ -35,11 +35,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import IGNORE_INDEX, URBANLF_CLASSES, RandomScaleCropFlip, UrbanLF
+from lfx.memory import dry_run
 from lfx.metrics import SegMetrics
 from lfx.scenes import SEG_SCENES, describe
 from lfx.synthetic import write_urbanlf
 
-from fopasm.lightfield import VIEW_SETS
+from fopasm.lightfield import VIEW_SETS, view_set
 
 #: The main job's synthetic scenes (``--scene default``, ``lfx.scenes.SEG_SCENES``): camouflaged (the center
 #: view is one texture, so it shows nothing of the objects), the background plane at 0.5-1 px/view and 1-3
@@ -197,6 +198,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    if args.dry_run:
+        num_classes = 1 + SEG_SCENES[args.scene].num_types if args.synthetic else len(URBANLF_CLASSES)
+        task = SegTask(num_classes)
+        return {"dry_run": dry_run(args, "seg", len(view_set(args.views)), num_classes, task.loss, "label", torch.int64)}
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, val_set, num_classes = build_datasets(args, runtime)
     if args.warmup is None:  # real recipe: 10 epochs of warm-up

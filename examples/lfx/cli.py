@@ -132,6 +132,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--eval-every", type=int, default=None, help="evaluate every N epochs (and after the last step)")
     g.add_argument("--num-figures", type=int, default=4, help="validation samples drawn in the prediction figure (0: no prediction/marker figures)")
     g.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
+    g.add_argument("--dry-run", nargs="?", const="auto", default=None, choices=("auto", "cuda", "cpu"),
+                   help="estimate the peak memory of a training step at these settings (per process, float32) on "
+                        "PyTorch's meta device, print it and exit: no data read or rendered, nothing written, no GPU "
+                        "needed (bare --dry-run: the device --device picks; see lfx/memory.py for what it counts)")
 
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
