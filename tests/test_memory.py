@@ -23,7 +23,7 @@ def _loss(out, y):
     return F.cross_entropy(out.logits, y) + out.reg_loss
 
 
-def _allocator_peak_of_second_step(fopasm_on: bool) -> int:
+def _allocator_peak_of_second_step(fopasm_on: bool, **options) -> int:
     """Bytes the CPU allocator holds at the peak of a second training step, the model built under the profiler.
 
     The profiler's allocation events carry the allocator's running total of what is allocated and not yet
@@ -33,7 +33,7 @@ def _allocator_peak_of_second_step(fopasm_on: bool) -> int:
     gc.collect()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], profile_memory=True) as prof:
         torch.manual_seed(0)
-        model = build_lfx("seg", "b0", num_views=VIEWS[1], num_classes=5, fopasm=fopasm_on).train()
+        model = build_lfx("seg", "b0", num_views=VIEWS[1], num_classes=5, fopasm=fopasm_on, **options).train()
         x, y = torch.randn(VIEWS), torch.randint(0, 5, (VIEWS[0], *VIEWS[-2:]))
         opt = torch.optim.AdamW(model.parameters())
         for step in range(2):
@@ -64,13 +64,14 @@ def _allocator_peak_of_second_step(fopasm_on: bool) -> int:
     return max(total for t, total, _ in totals if start <= t <= end) - before
 
 
-@pytest.mark.parametrize("fopasm_on", [True, False], ids=["lfx", "cmnext"])
-def test_estimate_matches_the_cpu_allocator_on_the_path_cuda_takes(fopasm_on):
+@pytest.mark.parametrize(("fopasm_on", "options"), [(True, {}), (False, {}), (True, {"checkpoint": True})],
+                         ids=["lfx", "cmnext", "lfx-checkpointed-blocks"])
+def test_estimate_matches_the_cpu_allocator_on_the_path_cuda_takes(fopasm_on, options):
     # the CPU running every other device's steps (the flat path, native dropout) runs what the meta device does;
     # the estimate for "cpu" runs attention through the CPU's flash kernel, as the real step does
     with cpu_steps(False), fopasm.impl("flat"):
-        measured = _allocator_peak_of_second_step(fopasm_on)
-    model = build_lfx("seg", "b0", num_views=VIEWS[1], num_classes=5, fopasm=fopasm_on)
+        measured = _allocator_peak_of_second_step(fopasm_on, **options)
+    model = build_lfx("seg", "b0", num_views=VIEWS[1], num_classes=5, fopasm=fopasm_on, **options)
     est = estimate_training_memory(model, VIEWS, _loss, device="cpu")
     assert est.peak == pytest.approx(measured, rel=0.01)
     params = sum(p.numel() for p in model.parameters())
@@ -134,4 +135,8 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(script, tmp_path, capsys
     est = result["dry_run"]
     assert est.device == "cuda" and est.peak > est.parameters + est.optimizer
     assert "training step, peak" in text and "batch 2 of 64x64 per process" in text and "for cuda" in text
+    assert "--checkpoint-blocks would keep" in text
+    recomputed = script.main(["--dry-run", "cuda", "--size", "64", "64", "--batch-size", "2", "--checkpoint-blocks"])
+    assert "--checkpoint-blocks would keep" not in capsys.readouterr().out
+    assert est.peak > recomputed["dry_run"].peak > est.parameters + est.optimizer
     assert list(tmp_path.iterdir()) == []  # no data rendered, no run folder

@@ -20,6 +20,8 @@ import train_lfx_urbanlf
 from lfx import engine
 from lfx.engine import NonFiniteLossError, build_optimizer, warmup_poly
 
+from fopasm import FoPASM
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 # 6 training samples at batch 2: 3 steps per epoch, so a 2-step run stops mid-epoch.
 TINY = ["--size", "32", "32", "--num-samples", "6", "--batch-size", "2", "--epochs", "2", "--num-figures", "1"]
@@ -143,7 +145,6 @@ def test_gradient_log_means_are_the_gradients_norms(monkeypatch, foreach):
     ``get_total_norm``'s foreach kernels and the per-tensor float64 fallback of PyTorch before 2.6."""
     import lfx.gradlog
     import torch.nn.functional as F
-    from fopasm import FoPASM
     from lfx.models import build_lfx
 
     if not foreach:
@@ -383,6 +384,20 @@ def test_bf16_autocast_trains_without_nans(tmp_path, cache):
     assert ckpt["step"] == 3 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
 
 
+def test_checkpoint_blocks_recompute_the_blocks_and_train_the_same_weights(tmp_path, cache):
+    args = train_lfx_urbanlf.parse_args(["--checkpoint-blocks"])
+    blocks = [m for m in engine.build_model(args, "seg", num_views=5, num_classes=3).modules() if isinstance(m, FoPASM)]
+    assert len(blocks) == 4 and all(b.checkpoint for b in blocks)
+    seg(tmp_path / "kept", cache, "--max-steps", "2", "--num-figures", "0")
+    seg(tmp_path / "recomputed", cache, "--max-steps", "2", "--num-figures", "0", "--checkpoint-blocks")
+    seg(tmp_path / "one", cache, "--max-steps", "1", "--num-figures", "0", "--checkpoint-blocks")
+    kept, recomputed, one = (torch.load(tmp_path / r / "last.pt", weights_only=True)["model"]
+                             for r in ("kept", "recomputed", "one"))
+    assert any(not torch.equal(v, one[k]) for k, v in recomputed.items() if ".fopasm." in f".{k}")  # blocks trained
+    for name, value in kept.items():  # the same dropout draws in the recomputation
+        torch.testing.assert_close(recomputed[name], value, rtol=1e-5, atol=1e-6, msg=name)
+
+
 def run_script(script: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(EXAMPLES / script), *args], capture_output=True, text=True,
                           timeout=300, cwd=cwd)
@@ -410,6 +425,8 @@ def test_command_line_errors_are_one_line_with_exit_status_2(tmp_path):
                           str(wrong))
     # a bad flag combination, and a bad value: argparse's errors in the same one-line form
     assert_one_line_error(run_script("train_lfx_dutlf.py", "--model", "center", "--gamma-init", "0.5"), "--model center")
+    assert_one_line_error(run_script("train_lfx_urbanlf.py", "--model", "cmnext", "--checkpoint-blocks"),
+                          "--checkpoint-blocks", "--model cmnext")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--epochs", "0"), "--epochs")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--compile", "no_such_backend"), "--compile no_such_backend",
                           "inductor")

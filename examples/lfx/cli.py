@@ -100,6 +100,10 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                    help="hold the FoP-ASM gammas at --gamma-init for the first STEPS steps (their learning rate 0), "
                         "so the blocks train before gamma can turn them down")
     g.add_argument("--reg-weight", type=float, default=1.0, help="lambda of the FoP-ASM subspace regularization")
+    g.add_argument("--checkpoint-blocks", action="store_true",
+                   help="recompute each FoP-ASM block in backward instead of keeping its intermediate tensors "
+                        "(activation checkpointing; the same results, dropout draws included): less memory on the "
+                        "path GPUs take, one more forward of the blocks a step (see --dry-run)")
 
     g = parser.add_argument_group("optimisation")
     g.add_argument("--epochs", type=int, default=None, help="training epochs (the schedule spans all of them)")
@@ -159,5 +163,6 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         if args.compile not in backends:
             parser.error(f"--compile {args.compile} is not a torch.compile backend here; expected one of "
                          f"{', '.join(torch.compiler.list_backends())} (or a debugging one, e.g. aot_eager or eager)")
-    if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0):
-        parser.error(f"--gamma-init and --reg-weight set FoP-ASM, which --model {args.model} does not have")
+    if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0 or args.checkpoint_blocks):
+        parser.error(f"--gamma-init, --reg-weight and --checkpoint-blocks set FoP-ASM, which --model {args.model} "
+                     "does not have")

@@ -391,7 +391,7 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
 
     ``--released-cmnext`` builds DELIVER's released code (``bug_compat=True, camera_norm_eps=1e-5``);
     ``fopasm_options`` (e.g. ``marker=False``, ``fopasm_stages=...``: the ablations) go to ``build_lfx``
-    with ``--model lfx``.
+    with ``--model lfx``, and ``--checkpoint-blocks`` builds its blocks with ``checkpoint=True``.
 
     Raises:
         FileNotFoundError: ``--pretrained`` names no file.
@@ -400,6 +400,8 @@ def build_model(args: argparse.Namespace, task: str, num_views: int, num_classes
 
     options = ({"gamma_init": args.gamma_init, "reg_weight": args.reg_weight, **fopasm_options}
                if args.model == "lfx" else {})
+    if args.model == "lfx" and getattr(args, "checkpoint_blocks", False):
+        options["checkpoint"] = True
     released = bool(getattr(args, "released_cmnext", False))
     return build_lfx(task, args.variant, num_views=num_views, num_classes=num_classes, fopasm=args.model == "lfx",
                      center_only=args.model == "center", bug_compat=released,

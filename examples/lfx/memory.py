@@ -37,6 +37,8 @@ from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
+from fopasm import FoPASM
+
 __all__ = ["LiveBytes", "MemoryEstimate", "estimate_training_memory", "fused_attention"]
 
 #: CUDA's caching allocator hands out blocks in multiples of this many bytes (what ``max_memory_allocated`` counts).
@@ -224,18 +226,29 @@ def dry_run(args: Any, task: str, num_views: int, num_classes: int | None, loss:
     model = build_model(argparse.Namespace(**{**vars(args), "pretrained": None}), task, num_views=num_views,
                         num_classes=num_classes)
     h, w = args.size
-    est = estimate_training_memory(
-        model, (args.batch_size, num_views, 3, h, w),
-        lambda out, y: loss(out.logits.float(), {target_key: y}) + out.reg_loss.float(),
-        target_dtype=target_dtype, device=device,
-        # AdamW's loop on the meta device, which has no fused kernel: the step comes after backward has freed
-        # the activations, so its per-parameter temporaries are not at the peak
-        optimizer=lambda m: build_optimizer(m, lr=args.lr, weight_decay=args.weight_decay,
-                                            gamma_lr_mult=args.gamma_lr_mult, fused=False))
+
+    def estimate() -> MemoryEstimate:
+        return estimate_training_memory(
+            model, (args.batch_size, num_views, 3, h, w),
+            lambda out, y: loss(out.logits.float(), {target_key: y}) + out.reg_loss.float(),
+            target_dtype=target_dtype, device=device,
+            # AdamW's loop on the meta device, which has no fused kernel: the step comes after backward has freed
+            # the activations, so its per-parameter temporaries are not at the peak
+            optimizer=lambda m: build_optimizer(m, lr=args.lr, weight_decay=args.weight_decay,
+                                                gamma_lr_mult=args.gamma_lr_mult, fused=False))
+
+    est = estimate()
     print(f"dry run: {args.model} MiT-{args.variant}, {num_views} views, batch {args.batch_size} of {h}x{w} per "
           f"process, estimated on the meta device for {device} (lfx/memory.py):")
     print(est.report())
     notes = []
+    blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
+    if device == "cuda" and blocks and not blocks[0].checkpoint:  # (the CPU's own Functions keep less already)
+        for block in blocks:
+            block.checkpoint = True
+        saved = est.peak - estimate().peak
+        notes.append(f"--checkpoint-blocks would keep {_gib(saved)} less ({saved / est.peak:.1%}; the blocks recomputed "
+                     "in backward)")
     if device == "cpu" and args.model == "lfx":
         notes.append("on the CPU the fused FoP-ASM Functions keep the views' residuals factored, a little less "
                      "(2% less for MiT-B0 at 64x64): the estimate is an upper bound there")
