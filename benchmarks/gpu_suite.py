@@ -13,7 +13,8 @@ run cut short keeps what it measured):
    (inference: eval, no grad, ``need_loss=False``), training step (forward, backward, the main job's
    AdamW: ``lfx.optim.build_optimizer``, fused where PyTorch has the kernel) and peak
    ``max_memory_allocated`` above the memory in use before the run; alternating runs
-   (``_common.time_alternating``); ratios LFX/CMNeXt are medians of the per-round ratios.
+   (``_common.time_alternating``); ratios LFX/CMNeXt are medians of the per-round ratios. Beside the
+   first variant's memory, the training scripts' ``--dry-run`` estimate of it (``lfx.memory``).
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
    (``torch.profiler``'s device events) of one forward (as in 2) and one forward+backward, fp32 eager, batch 1.
 4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).
@@ -48,6 +49,7 @@ import torch.nn.functional as F
 from _common import machine, markdown_table, peak_memory_of, time_alternating, write_results
 from bench_block import STAGES, GemmFloor, block_train_step
 from bench_overhead import build
+from lfx.memory import estimate_training_memory
 from lfx.optim import build_optimizer
 
 from fopasm import FoPASM
@@ -202,7 +204,21 @@ def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> d
         row["memory"] = {mode: {n: peak_memory_of(fns[n], device) for n in models}
                          for mode, fns in (("forward", {n: forward_fn(m, x, dtype) for n, m in models.items()}),
                                            ("train", steps))}
+        if dtype is None and variant == cfg["variants"][0]:  # fp32, the first variant: the estimate beside it
+            row["estimate"] = {n: estimate_step(n, variant, batch, cfg, device) for n in models}
     return row
+
+
+def estimate_step(name, variant, batch, cfg, device) -> int:
+    """``--dry-run``'s estimate (``lfx.memory``, on the meta device) of what ``train_fn`` holds above the steady
+    state, for the device the suite runs on: the column to check against ``max_memory_allocated``."""
+    model = build(name, variant, cfg["views"], torch.device("cpu"))
+    est = estimate_training_memory(
+        model, (batch, cfg["views"], 3, *cfg["size"]),
+        lambda out, y: F.cross_entropy(out.logits.float(), y) + out.reg_loss,
+        device="cuda" if device.type == "cuda" else "cpu",
+        optimizer=lambda m: build_optimizer(m, lr=1e-5, weight_decay=0.01, fused=False))
+    return est.step
 
 
 def device_kernels(fn, device) -> int | None:
@@ -264,7 +280,8 @@ def section_table(name: str, rows: list[dict]) -> str:
               "LFX step ms", "LFX/CMNeXt step"]
     compiled = name.startswith("compiled")
     header += ["compile s (CMNeXt / LFX)", "max |logits - eager| (CMNeXt / LFX)"] if compiled else \
-        ["CMNeXt step MiB", "LFX step MiB", "LFX/CMNeXt step memory", "LFX/CMNeXt fwd memory"]
+        ["CMNeXt step MiB", "LFX step MiB", "LFX/CMNeXt step memory", "LFX/CMNeXt fwd memory",
+         "--dry-run estimate of the step MiB (CMNeXt / LFX)"]
     out = []
     for r in rows:
         row = [r["variant"].upper(), r["batch"], ms(r["forward"]["cmnext"]), ms(r["forward"]["lfx"]),
@@ -273,9 +290,10 @@ def section_table(name: str, rows: list[dict]) -> str:
             row += [f"{r['compile_s']['cmnext']:.0f} / {r['compile_s']['lfx']:.0f}",
                     f"{r['max_abs_diff_vs_eager']['cmnext']:.1e} / {r['max_abs_diff_vs_eager']['lfx']:.1e}"]
         else:
-            mem = r["memory"]
+            mem, est = r["memory"], r.get("estimate")
             row += [f"{mem['train']['cmnext'] / 2**20:.0f}", f"{mem['train']['lfx'] / 2**20:.0f}",
-                    memory_ratio(mem["train"]), memory_ratio(mem["forward"])]
+                    memory_ratio(mem["train"]), memory_ratio(mem["forward"]),
+                    f"{est['cmnext'] / 2**20:.0f} / {est['lfx'] / 2**20:.0f}" if est else ""]
         out.append(row)
     return markdown_table(header, out)
 

@@ -78,6 +78,8 @@ def test_estimate_matches_the_cpu_allocator_on_the_path_cuda_takes(fopasm_on, op
     assert est.num_parameters == params
     assert est.gradients == 4 * params and est.optimizer >= 8 * params  # float32, AdamW's two moments (and steps)
     assert est.parameters >= 4 * params and est.activations > 0
+    assert est.batch == 4 * VIEWS[0] * 3 * 3 * 64 * 64 + 8 * VIEWS[0] * 64 * 64  # float32 views, int64 labels
+    assert 0 < est.step == est.peak - est.parameters - est.gradients - est.optimizer - est.batch
     assert next(model.parameters()).device.type == "cpu"  # a copy ran on the meta device
 
 

@@ -126,6 +126,13 @@ class MemoryEstimate(NamedTuple):
     optimizer: int  #: the optimizer's state (AdamW: two tensors a parameter, and its steps)
     peak: int  #: everything at once at the second step's peak
     num_parameters: int
+    batch: int = 0  #: the batch's views and target
+
+    @property
+    def step(self) -> int:
+        """The peak above what is held between steps (parameters, gradients, optimizer state, the batch): what
+        ``torch.cuda.max_memory_allocated`` counts above ``memory_allocated`` before a step of the steady state."""
+        return self.peak - self.parameters - self.gradients - self.optimizer - self.batch
 
     @property
     def activations(self) -> int:
@@ -204,7 +211,8 @@ def estimate_training_memory(
     tensors = params + list(net.buffers())
     return MemoryEstimate(
         device=device, parameters=_size(tensors, block), gradients=_size([p.grad for p in params if p.grad is not None], block),
-        optimizer=_size(_state_tensors(opt), block), peak=tracker.peak, num_parameters=sum(p.numel() for p in params))
+        optimizer=_size(_state_tensors(opt), block), peak=tracker.peak, num_parameters=sum(p.numel() for p in params),
+        batch=_size([x, y], block))
 
 
 def dry_run(args: Any, task: str, num_views: int, num_classes: int | None, loss: Callable[[Tensor, dict], Tensor],
