@@ -14,7 +14,9 @@ run cut short keeps what it measured):
    AdamW: ``lfx.optim.build_optimizer``, fused where PyTorch has the kernel) and peak
    ``max_memory_allocated`` above the memory in use before the run; alternating runs
    (``_common.time_alternating``); ratios LFX/CMNeXt are medians of the per-round ratios. Beside the
-   first variant's memory, the training scripts' ``--dry-run`` estimate of it (``lfx.memory``).
+   first variant's memory, the training scripts' ``--dry-run`` estimate of it (``lfx.memory``), and that
+   variant's fp32 training step with ``--checkpoint-blocks`` too (``FoPASM(checkpoint=True)``: time and memory
+   against CMNeXt, to decide whether GPUs should checkpoint the blocks by default).
 3. ``ops``: aten operators that are not views (``bench_dispatch.count_ops``) and device kernels
    (``torch.profiler``'s device events) of one forward (as in 2) and one forward+backward, fp32 eager, batch 1.
 4. ``models_bf16``, ``models_fp16``: section 2 under autocast (fp16 training with a GradScaler).
@@ -179,7 +181,10 @@ def autocast(device, dtype):
 def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> dict:
     """LFX vs CMNeXt: forward, training step, peak memory (and compile time when ``compiled``)."""
     x, target = batch_of(cfg, batch, device)
-    eager = {name: build(name, variant, cfg["views"], device) for name in ("lfx", "cmnext")}
+    # fp32 eager on the first variant: LFX with --checkpoint-blocks too (training step and its memory)
+    checkpointed = not compiled and dtype is None and variant == cfg["variants"][0]
+    eager = {name: build(name, variant, cfg["views"], device)
+             for name in ("lfx", "cmnext", *(("lfx-ckpt",) if checkpointed else ()))}
     row = {"variant": variant, "batch": batch}
     if compiled:
         models = {name: torch.compile(m, backend=cfg["backend"]) for name, m in eager.items()}
@@ -195,18 +200,28 @@ def models_unit(variant, batch, dtype, cfg, device, compiled: bool = False) -> d
     else:
         models = eager
     timing = partial(time_alternating, repeats=cfg["repeats"], warmup=cfg["warmup"], device=device)
-    fwd = timing({n: forward_fn(m, x, dtype) for n, m in models.items()})
+    forwards = {n: forward_fn(m, x, dtype) for n, m in models.items() if n != "lfx-ckpt"}  # (no grad: no checkpoint)
+    fwd = timing(forwards)
     steps = {n: train_fn(m, eager[n], x, target, dtype) for n, m in models.items()}
     train = timing(steps)
     row.update(forward=fwd, train=train, forward_ratio=paired_ratio(fwd, "lfx", "cmnext"),
                train_ratio=paired_ratio(train, "lfx", "cmnext"))
+    if checkpointed:
+        row["ckpt_train_ratio"] = paired_ratio(train, "lfx-ckpt", "cmnext")
     if not compiled:
-        row["memory"] = {mode: {n: peak_memory_of(fns[n], device) for n in models}
-                         for mode, fns in (("forward", {n: forward_fn(m, x, dtype) for n, m in models.items()}),
-                                           ("train", steps))}
-        if dtype is None and variant == cfg["variants"][0]:  # fp32, the first variant: the estimate beside it
+        row["memory"] = {mode: {n: peak_memory_of(fn, device) for n, fn in fns.items()}
+                         for mode, fns in (("forward", forwards), ("train", steps))}
+        if checkpointed:  # the --dry-run estimate beside the measured memory
             row["estimate"] = {n: estimate_step(n, variant, batch, cfg, device) for n in models}
     return row
+
+
+def checkpointed_cells(r: dict) -> list[str]:
+    """The LFX ``--checkpoint-blocks`` columns of a models row (empty cells where it was not run)."""
+    if "ckpt_train_ratio" not in r:
+        return ["", ""]
+    mem = r["memory"]["train"]
+    return [f"{r['ckpt_train_ratio']:.3f}", f"{mem['lfx-ckpt'] / mem['cmnext']:.3f}" if mem["cmnext"] >= 2**20 else "n/a"]
 
 
 def estimate_step(name, variant, batch, cfg, device) -> int:
@@ -281,7 +296,7 @@ def section_table(name: str, rows: list[dict]) -> str:
     compiled = name.startswith("compiled")
     header += ["compile s (CMNeXt / LFX)", "max |logits - eager| (CMNeXt / LFX)"] if compiled else \
         ["CMNeXt step MiB", "LFX step MiB", "LFX/CMNeXt step memory", "LFX/CMNeXt fwd memory",
-         "--dry-run estimate of the step MiB (CMNeXt / LFX)"]
+         "LFX --checkpoint-blocks/CMNeXt step", "its step memory", "--dry-run estimate of the step MiB (CMNeXt / LFX / LFX --checkpoint-blocks)"]
     out = []
     for r in rows:
         row = [r["variant"].upper(), r["batch"], ms(r["forward"]["cmnext"]), ms(r["forward"]["lfx"]),
@@ -292,8 +307,8 @@ def section_table(name: str, rows: list[dict]) -> str:
         else:
             mem, est = r["memory"], r.get("estimate")
             row += [f"{mem['train']['cmnext'] / 2**20:.0f}", f"{mem['train']['lfx'] / 2**20:.0f}",
-                    memory_ratio(mem["train"]), memory_ratio(mem["forward"]),
-                    f"{est['cmnext'] / 2**20:.0f} / {est['lfx'] / 2**20:.0f}" if est else ""]
+                    memory_ratio(mem["train"]), memory_ratio(mem["forward"]), *checkpointed_cells(r),
+                    " / ".join(f"{est[n] / 2**20:.0f}" for n in ("cmnext", "lfx", "lfx-ckpt")) if est else ""]
         out.append(row)
     return markdown_table(header, out)
 

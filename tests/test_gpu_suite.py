@@ -32,7 +32,8 @@ def test_smoke_run_writes_every_section(tmp_path):
         for row in data["sections"][name]["rows"]:
             assert row["forward"]["lfx"]["median"] > 0 and row["train"]["cmnext"]["median"] > 0, name
     for row in data["sections"]["models_fp32"]["rows"]:  # the --dry-run estimate beside the measured memory
-        assert row["estimate"]["lfx"] > row["estimate"]["cmnext"] > 0
+        assert row["estimate"]["lfx"] > row["estimate"]["lfx-ckpt"] > row["estimate"]["cmnext"] > 0
+        assert row["ckpt_train_ratio"] > 0 and row["train"]["lfx-ckpt"]["median"] > 0
     ops = data["sections"]["ops"]["rows"][0]["ops"]
     assert ops["lfx"]["forward"] > ops["cmnext"]["forward"] > 0  # FoP-ASM adds operators, it removes none
     for row in data["sections"]["compiled_fp32"]["rows"]:
