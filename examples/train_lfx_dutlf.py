@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import DUTLFV2, RandomScaleCropFlip, read_gray
-from lfx.memory import dry_run
+from lfx.dry_run import dry_run
 from lfx.metrics import SODMetrics, prepare_sod_prediction
 from lfx.scenes import SOD_SCENES, describe
 from lfx.synthetic import write_dutlf

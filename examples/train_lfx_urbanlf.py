@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # `import lfx` when ru
 from lfx import engine
 from lfx.cli import ArgumentParser, run_main
 from lfx.data import IGNORE_INDEX, URBANLF_CLASSES, RandomScaleCropFlip, UrbanLF
-from lfx.memory import dry_run
+from lfx.dry_run import dry_run
 from lfx.metrics import SegMetrics
 from lfx.scenes import SEG_SCENES, describe
 from lfx.synthetic import write_urbanlf
@@ -201,7 +201,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.dry_run:
         num_classes = 1 + SEG_SCENES[args.scene].num_types if args.synthetic else len(URBANLF_CLASSES)
         task = SegTask(num_classes)
-        return {"dry_run": dry_run(args, "seg", len(view_set(args.views)), num_classes, task.loss, "label", torch.int64)}
+        return {"dry_run": dry_run(args, "seg", len(view_set(args.views)), num_classes, task.loss, "label", torch.int64,
+                                   view_sets={name: len(view_set(name)) for name in VIEW_SETS})}
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, val_set, num_classes = build_datasets(args, runtime)
     if args.warmup is None:  # real recipe: 10 epochs of warm-up

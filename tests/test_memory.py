@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 import train_lfx_dutlf
 import train_lfx_urbanlf
+from lfx.dry_run import largest_batch
 from lfx.memory import CUDA_BLOCK, LiveBytes, estimate_training_memory, fused_attention
 from lfx.models import build_lfx
 from torch._C._profiler import _EventType
@@ -134,11 +135,41 @@ def test_dry_run_prints_the_estimate_and_writes_nothing(script, tmp_path, capsys
     result = script.main(["--dry-run", "cuda", "--size", "64", "64", "--batch-size", "2", "--out", str(out),
                           "--data-cache", str(tmp_path / "cache")])
     text = capsys.readouterr().out
-    est = result["dry_run"]
+    est = result["dry_run"]["estimate"]
     assert est.device == "cuda" and est.peak > est.parameters + est.optimizer
     assert "training step, peak" in text and "batch 2 of 64x64 per process" in text and "for cuda" in text
     assert "--checkpoint-blocks would keep" in text
     recomputed = script.main(["--dry-run", "cuda", "--size", "64", "64", "--batch-size", "2", "--checkpoint-blocks"])
     assert "--checkpoint-blocks would keep" not in capsys.readouterr().out
-    assert est.peak > recomputed["dry_run"].peak > est.parameters + est.optimizer
+    assert est.peak > recomputed["dry_run"]["estimate"].peak > est.parameters + est.optimizer
+    assert result["dry_run"]["max_batch"] is None  # no --fit-memory
     assert list(tmp_path.iterdir()) == []  # no data rendered, no run folder
+
+
+@pytest.mark.parametrize("peaks", [
+    lambda b: 100 + 30 * b,  # a straight line
+    lambda b: 100 + 30 * b + (b * b if b > 5 else 0),  # bends upward: the line through 1 and 2 overshoots
+    lambda b: 100 + 30 * b - (5 * b if b > 3 else 0),  # bends down: it undershoots
+    lambda b: 100 + 64 * -(-b // 4),  # steps of 4 (the slope from 1 to 2 is 0)
+], ids=["line", "convex", "concave", "steps"])
+@pytest.mark.parametrize("budget", [99, 130, 131, 400, 1000])
+def test_largest_batch_is_the_largest_that_fits(peaks, budget):
+    calls = []
+    got = largest_batch(lambda b: calls.append(b) or peaks(b), budget)
+    want = max((b for b in range(1, 2000) if peaks(b) <= budget), default=0)
+    assert got == want and len(calls) <= 20
+
+
+def test_fit_memory_finds_the_batch_and_the_view_sets_that_fit(capsys):
+    argv = ["--dry-run", "cpu", "--size", "64", "64", "--batch-size", "2", "--variant", "b0"]
+    one = train_lfx_urbanlf.main([*argv, "--batch-size", "1"])["dry_run"]["estimate"].peak
+    budget = 3 * one  # (GiB on the command line)
+    result = train_lfx_urbanlf.main([*argv, "--fit-memory", str(budget / 2**30)])["dry_run"]
+    text = capsys.readouterr().out
+    best = result["max_batch"]
+    peak = {b: train_lfx_urbanlf.main([*argv, "--batch-size", str(b)])["dry_run"]["estimate"].peak for b in (best, best + 1)}
+    assert best > 3 and peak[best] <= budget < peak[best + 1]  # parameters and optimizer state do not grow with it
+    assert f"largest --batch-size at 5 views: {best}" in text
+    sets = result["view_sets"]
+    assert "center" not in sets and sets["3x3"] == sets["lf8"] > sets["cross5"]  # 9 views against 5
+    assert list(sets)[-1] == "lf80" or sets[list(sets)[-1]] > budget  # stops at the first that does not fit

@@ -427,6 +427,7 @@ def test_command_line_errors_are_one_line_with_exit_status_2(tmp_path):
     assert_one_line_error(run_script("train_lfx_dutlf.py", "--model", "center", "--gamma-init", "0.5"), "--model center")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--model", "cmnext", "--checkpoint-blocks"),
                           "--checkpoint-blocks", "--model cmnext")
+    assert_one_line_error(run_script("train_lfx_urbanlf.py", "--fit-memory", "8"), "--fit-memory 8.0 without --dry-run")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--epochs", "0"), "--epochs")
     assert_one_line_error(run_script("train_lfx_urbanlf.py", "--compile", "no_such_backend"), "--compile no_such_backend",
                           "inductor")

@@ -140,6 +140,9 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                    help="estimate the peak memory of a training step at these settings (per process, float32) on "
                         "PyTorch's meta device, print it and exit: no data read or rendered, nothing written, no GPU "
                         "needed (bare --dry-run: the device --device picks; see lfx/memory.py for what it counts)")
+    g.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
+                   help="with --dry-run: also find the largest --batch-size whose estimated peak fits in GIB GiB per "
+                        "process, and (train_lfx_urbanlf.py) each --views set's peak at --batch-size")
 
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -163,6 +166,9 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         if args.compile not in backends:
             parser.error(f"--compile {args.compile} is not a torch.compile backend here; expected one of "
                          f"{', '.join(torch.compiler.list_backends())} (or a debugging one, e.g. aot_eager or eager)")
+    if args.fit_memory is not None and (args.dry_run is None or not args.fit_memory > 0):
+        parser.error(f"--fit-memory takes a positive size in GiB and goes with --dry-run; got --fit-memory "
+                     f"{args.fit_memory}" + ("" if args.dry_run else " without --dry-run"))
     if args.model != "lfx" and (args.gamma_init != 0.0 or args.reg_weight != 1.0 or args.checkpoint_blocks):
         parser.error(f"--gamma-init, --reg-weight and --checkpoint-blocks set FoP-ASM, which --model {args.model} "
                      "does not have")

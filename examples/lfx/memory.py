@@ -37,9 +37,7 @@ from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-from fopasm import FoPASM
-
-__all__ = ["LiveBytes", "MemoryEstimate", "estimate_training_memory", "fused_attention"]
+__all__ = ["LiveBytes", "MemoryEstimate", "estimate_training_memory", "fused_attention", "gib"]
 
 #: CUDA's caching allocator hands out blocks in multiples of this many bytes (what ``max_memory_allocated`` counts).
 CUDA_BLOCK = 512
@@ -146,10 +144,11 @@ class MemoryEstimate(NamedTuple):
                 ("optimizer state", self.optimizer, "AdamW: two per parameter"),
                 ("activations and temporaries", self.activations, "at the peak, above the two rows before"),
                 ("training step, peak", self.peak, f"estimated for {self.device}, float32")]
-        return "\n".join(f"  {name:<28} {_gib(size):>10}  {note}" for name, size, note in rows)
+        return "\n".join(f"  {name:<28} {gib(size):>10}  {note}" for name, size, note in rows)
 
 
-def _gib(size: int) -> str:
+def gib(size: int) -> str:
+    """``size`` bytes as GiB, or MiB under 1 GiB."""
     return f"{size / 2**30:.2f} GiB" if size >= 2**30 else f"{size / 2**20:.1f} MiB"
 
 
@@ -213,59 +212,3 @@ def estimate_training_memory(
         device=device, parameters=_size(tensors, block), gradients=_size([p.grad for p in params if p.grad is not None], block),
         optimizer=_size(_state_tensors(opt), block), peak=tracker.peak, num_parameters=sum(p.numel() for p in params),
         batch=_size([x, y], block))
-
-
-def dry_run(args: Any, task: str, num_views: int, num_classes: int | None, loss: Callable[[Tensor, dict], Tensor],
-            target_key: str, target_dtype: torch.dtype) -> MemoryEstimate:
-    """``--dry-run`` of a training script: the estimate for its model, batch and crop, printed.
-
-    ``loss(logits, batch)`` is the task's loss on float32 logits and a batch holding ``target_key``; the step
-    adds the model's ``reg_loss``, as training does. ``--pretrained`` is not read (the weights' values do not
-    change the memory).
-    """
-    import argparse
-
-    from .engine import build_model
-    from .optim import build_optimizer
-
-    device = args.dry_run
-    if device == "auto":
-        device = "cuda" if args.device.startswith("cuda") or (args.device == "auto" and torch.cuda.is_available()) else "cpu"
-    model = build_model(argparse.Namespace(**{**vars(args), "pretrained": None}), task, num_views=num_views,
-                        num_classes=num_classes)
-    h, w = args.size
-
-    def estimate() -> MemoryEstimate:
-        return estimate_training_memory(
-            model, (args.batch_size, num_views, 3, h, w),
-            lambda out, y: loss(out.logits.float(), {target_key: y}) + out.reg_loss.float(),
-            target_dtype=target_dtype, device=device,
-            # AdamW's loop on the meta device, which has no fused kernel: the step comes after backward has freed
-            # the activations, so its per-parameter temporaries are not at the peak
-            optimizer=lambda m: build_optimizer(m, lr=args.lr, weight_decay=args.weight_decay,
-                                                gamma_lr_mult=args.gamma_lr_mult, fused=False))
-
-    est = estimate()
-    print(f"dry run: {args.model} MiT-{args.variant}, {num_views} views, batch {args.batch_size} of {h}x{w} per "
-          f"process, estimated on the meta device for {device} (lfx/memory.py):")
-    print(est.report())
-    notes = []
-    blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
-    if device == "cuda" and blocks and not blocks[0].checkpoint:  # (the CPU's own Functions keep less already)
-        for block in blocks:
-            block.checkpoint = True
-        saved = est.peak - estimate().peak
-        notes.append(f"--checkpoint-blocks would keep {_gib(saved)} less ({saved / est.peak:.1%}; the blocks recomputed "
-                     "in backward)")
-    if device == "cpu" and args.model == "lfx":
-        notes.append("on the CPU the fused FoP-ASM Functions keep the views' residuals factored, a little less "
-                     "(2% less for MiT-B0 at 64x64): the estimate is an upper bound there")
-    if args.amp != "off":
-        notes.append(f"--amp {args.amp} is not modelled: the estimate is float32 (autocast keeps about half the activations)")
-    if getattr(args, "compile", None):
-        notes.append("--compile is not modelled: the estimate is for eager mode")
-    if getattr(args, "accumulate", 1) > 1:
-        notes.append(f"--accumulate {args.accumulate} does not change it: each batch's activations are freed in its backward")
-    notes.append("under torchrun each process holds this, and DDP's gradient buckets (about the gradients' size) besides")
-    print("\n".join(f"  note: {n}" for n in notes))
-    return est
