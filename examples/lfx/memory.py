@@ -14,9 +14,9 @@ counts, and attention runs as ``scaled_dot_product_attention`` runs it on CUDA i
 kernel, which keeps no attention matrix); for ``"cpu"`` as on the CPU (its flash kernel). On the meta device
 FoP-ASM takes the flat path, the one CUDA takes.
 
-What it does not count: memory outside PyTorch's allocator (the CUDA context, cuDNN's and cuBLAS's own
-handles and workspaces where they do not come from the allocator), fragmentation (``memory_reserved`` is higher
-than ``max_memory_allocated``), autocast (the estimate is for float32: meta tensors do not autocast; under
+What it does not count: memory outside PyTorch's allocator (the CUDA context and the libraries' handles),
+the workspaces cuBLAS and cuDNN kernels take from the caching allocator (which ``max_memory_allocated`` does
+count: a few MiB to tens of MiB), fragmentation (``memory_reserved`` is higher than ``max_memory_allocated``), autocast (the estimate is for float32: meta tensors do not autocast; under
 bfloat16/float16 autocast activations take about half, with cast copies of the weights), DDP's gradient buckets
 (about the gradients' size again, per process), and, on the CPU, the fused FoP-ASM Functions (which keep the
 views' residuals factored). Checked against the CPU allocator's own count (``tests/test_memory.py``); against
