@@ -179,7 +179,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     if args.dry_run:
-        return {"dry_run": dry_run(args, "sod", args.views, None, SODTask().loss, "mask", torch.float32)}
+        counts = (5, 9, 33, 81) if args.representation == "sai" else (5, 9, 13)  # --fit-memory's view counts
+        return {"dry_run": dry_run(args, "sod", args.views, None, SODTask().loss, "mask", torch.float32,
+                                   view_sets={f"--views {n}": n for n in counts})}
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, test_set, num_views = build_datasets(args, runtime)
     if args.warmup is None:

@@ -142,7 +142,7 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
                         "needed (bare --dry-run: the device --device picks; see lfx/memory.py for what it counts)")
     g.add_argument("--fit-memory", type=float, default=None, metavar="GIB",
                    help="with --dry-run: also find the largest --batch-size whose estimated peak fits in GIB GiB per "
-                        "process, and (train_lfx_urbanlf.py) each --views set's peak at --batch-size")
+                        "process, and each --views set's (or count's) peak at --batch-size")
 
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

@@ -2,8 +2,8 @@
 
 ``--dry-run [auto|cuda|cpu]`` prints :func:`lfx.memory.estimate_training_memory` for the model, views, batch
 and crop the other flags give, with what it does not model; ``--fit-memory GIB`` with it searches for what fits
-in ``GIB`` per process: the largest ``--batch-size`` at these views, and (``train_lfx_urbanlf.py``) each
-``--views`` set's peak at this batch. Each estimate runs two training steps on the meta device (seconds each).
+in ``GIB`` per process: the largest ``--batch-size`` at these views, and each ``--views`` set's
+(``train_lfx_urbanlf.py``) or view count's (``train_lfx_dutlf.py``) peak at this batch. Each estimate runs two training steps on the meta device (seconds each).
 """
 
 from __future__ import annotations
@@ -140,11 +140,11 @@ def dry_run(args: argparse.Namespace, task: str, num_views: int, num_classes: in
     if view_sets and args.model != "center":  # (MiT alone reads the center view only)
         view_sets = {name: count for name, count in view_sets.items() if count >= 2}  # a light field: 2 or more
         result["view_sets"] = {}
-        print(f"  --views at batch {batch}:", flush=True)
+        print(f"  --views choices at batch {batch}:", flush=True)
         ordered = sorted(view_sets.items(), key=lambda kv: kv[1])
         for i, (name, count) in enumerate(ordered):
             peak = result["view_sets"][name] = estimate(count, batch).peak
-            print(f"    {name:<8} {count:>3} views  {gib(peak):>10}  {'fits' if peak <= budget else 'does not fit'}",
+            print(f"    {name:<10} {count:>3} views  {gib(peak):>10}  {'fits' if peak <= budget else 'does not fit'}",
                   flush=True)
             if peak > budget and i + 1 < len(ordered):  # more views need more
                 print(f"    (not estimated: {', '.join(n for n, _ in ordered[i + 1:])}, with more views)", flush=True)
