@@ -173,3 +173,32 @@ def test_fit_memory_finds_the_batch_and_the_view_sets_that_fit(capsys):
     sets = result["view_sets"]
     assert "center" not in sets and sets["3x3"] == sets["lf8"] > sets["cross5"]  # 9 views against 5
     assert list(sets)[-1] == "lf80" or sets[list(sets)[-1]] > budget  # stops at the first that does not fit
+
+
+@pytest.mark.parametrize("path", ["gpu-steps", "autograd"])
+def test_the_blocks_loss_holds_no_elementwise_buffer(path):
+    """On the path GPUs take (and under impl("autograd")), the 0-dim reg_loss owns a few bytes: mse_loss's own
+    0-dim result would hold its (tokens, C) buffer for as long as a caller keeps the stages' losses."""
+    block = fopasm.FoPASM(16).train()
+    center, aux = torch.randn(2, 16, 12, 12), torch.randn(2, 4, 16, 12, 12)
+    steps = (cpu_steps(False), fopasm.impl("flat")) if path == "gpu-steps" else (cpu_steps(True), fopasm.impl("autograd"))
+    with steps[0], steps[1]:
+        loss = block(center, aux).reg_loss
+    assert loss.dim() == 0 and loss.untyped_storage().nbytes() <= 8
+
+
+def test_what_a_block_keeps_for_backward():
+    """benchmarks/bench_saved.py at a small shape: the blocked path keeps no copy of the views, checkpointing only
+    the inputs, and the path GPUs take about seven times the views' size (five CPU-fused)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_saved import kept
+
+    units = {path: kept((32, 24, 32), 5, path)["total_units"] for path in ("flat, CUDA steps", "flat", "blocked",
+                                                                             "checkpoint")}
+    assert units["checkpoint"] == pytest.approx(1.0, abs=0.01)  # the input, nothing else
+    assert units["blocked"] < 1.5 and not kept((32, 24, 32), 5, "blocked")["keeps_input"]
+    assert 6.0 < units["flat, CUDA steps"] < 7.5, units  # 8.25 while mse_loss's 0-dim loss held its buffer
+    assert units["flat"] < units["flat, CUDA steps"] - 1, units

@@ -18,7 +18,7 @@ batched ``baddbmm`` with the weights broadcast over the views (a view, no copy).
 from the convolutions' 4-d weights by ``flatten`` (whose gradient is a view too); the centers and the
 auxiliary views go through the subspace as one batch (centers first, so the auxiliary views and their
 gradients stay one contiguous block), and each weight enters the graph once. No pixel-block loops:
-one block at MiT-B2's stage-1 shape dispatches 17 operators forward and 67 forward and backward (24
+one block at MiT-B2's stage-1 shape dispatches 18 operators forward and 69 forward and backward (24
 and 74 on the CPU, below), whatever the map size (``benchmarks/bench_dispatch.py``). On a GPU each is
 at least one kernel launch; under ``torch.compile`` the element-wise chains fuse. What this path gives
 up against the blocked one is memory and arithmetic: autograd keeps the residuals ``r`` of every
@@ -317,9 +317,15 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     center_hat = like_layout(center_hat.flatten(-2), center.flatten(-2)).reshape(center.shape)
     if reg is None:
         return center_hat, aux_hat, None
-    # ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast)
+    # lambda ||r* - r^S||^2 / (S*C*H*W), averaged over the batch: the mean squared error (float32 under autocast).
+    # The 0-dim tensor mse_loss returns holds its whole elementwise buffer, r*'s size (seen with torch 2.14 on the
+    # CPU; not on the meta device), for as long as the loss lives, in a caller's list of the stages' losses too. So
+    # off the CPU's small maps its sum is scaled, a tensor of its own (one operator more where lambda is 1)
     r_star, r_proj = _dense(r_star, r_proj)
     if r_star.dtype in (torch.float16, torch.bfloat16):
         r_star, r_proj = r_star.float(), r_proj.float()
-    loss = torch.nn.functional.mse_loss(r_star, r_proj)
-    return center_hat, aux_hat, loss if reg.weight == 1.0 else loss * reg.weight
+    if cpu_ops:
+        loss = torch.nn.functional.mse_loss(r_star, r_proj)
+        return center_hat, aux_hat, loss if reg.weight == 1.0 else loss * reg.weight
+    loss = torch.nn.functional.mse_loss(r_star, r_proj, reduction="sum").mul(reg.weight / r_star.numel())
+    return center_hat, aux_hat, loss
