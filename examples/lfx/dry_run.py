@@ -117,12 +117,14 @@ def dry_run(args: argparse.Namespace, task: str, num_views: int, num_classes: in
         notes.append("on the CPU the fused FoP-ASM Functions keep the views' residuals factored, a little less "
                      "(2% less for MiT-B0 at 64x64): the estimate is an upper bound there")
     if args.amp != "off":
-        notes.append(f"--amp {args.amp} is not modelled: the estimate is float32 (autocast keeps about half the activations)")
+        notes.append(f"--amp {args.amp} is not modelled: the estimate is for float32 (autocast keeps lower-precision "
+                     "activations and cast copies of the weights)")
     if getattr(args, "compile", None):
         notes.append("--compile is not modelled: the estimate is for eager mode")
     if getattr(args, "accumulate", 1) > 1:
         notes.append(f"--accumulate {args.accumulate} does not change it: each batch's activations are freed in its backward")
-    notes.append("under torchrun each process holds this, and DDP's gradient buckets (about the gradients' size) besides")
+    notes.append("under torchrun each process holds this, and up to the gradients' size more: DDP's all-reduce buckets, "
+                 "which hold the gradients (as views) through the whole step")
     print("\n".join(f"  note: {n}" for n in notes), flush=True)
     result: dict[str, Any] = {"estimate": est, "max_batch": None, "view_sets": None}
     if args.fit_memory is None:

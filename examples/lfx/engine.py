@@ -207,7 +207,9 @@ def fit(
     model = model.to(runtime.device)
     if runtime.distributed and runtime.device.type == "cuda":
         model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    net = (DistributedDataParallel(model, device_ids=[runtime.device.index] if runtime.device.type == "cuda" else None)
+    # the gradients as views of DDP's all-reduce buckets: one copy of them per process, not two
+    net = (DistributedDataParallel(model, device_ids=[runtime.device.index] if runtime.device.type == "cuda" else None,
+                                   gradient_as_bucket_view=True)
            if runtime.distributed else model)
     if getattr(args, "compile", None):  # the training steps only; evaluation, figures and checkpoints use `model`
         net = torch.compile(net, backend=args.compile)

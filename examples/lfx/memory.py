@@ -16,11 +16,12 @@ FoP-ASM takes the flat path, the one CUDA takes.
 
 What it does not count: memory outside PyTorch's allocator (the CUDA context and the libraries' handles),
 the workspaces cuBLAS and cuDNN kernels take from the caching allocator (which ``max_memory_allocated`` does
-count: a few MiB to tens of MiB), fragmentation (``memory_reserved`` is higher than ``max_memory_allocated``), autocast (the estimate is for float32: meta tensors do not autocast; under
-bfloat16/float16 autocast activations take about half, with cast copies of the weights), DDP's gradient buckets
-(about the gradients' size again, per process), and, on the CPU, the fused FoP-ASM Functions (which keep the
-views' residuals factored). Checked against the CPU allocator's own count (``tests/test_memory.py``); against
-``max_memory_allocated`` by ``benchmarks/gpu_suite.py`` on the first GPU it runs on.
+count), fragmentation (``memory_reserved`` is higher than ``max_memory_allocated``), autocast (the estimate is
+for float32: meta tensors do not autocast, and autocast keeps lower-precision activations and cast copies of
+the weights), DDP's all-reduce buckets (which the training scripts' gradients are views of: up to the
+gradients' size more, held through the whole step), and, on the CPU, the fused FoP-ASM Functions (which keep
+the views' residuals factored). Checked against the CPU allocator's own count (``tests/test_memory.py``);
+against ``max_memory_allocated`` by ``benchmarks/gpu_suite.py`` on the first GPU it runs on.
 """
 
 from __future__ import annotations
