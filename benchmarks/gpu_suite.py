@@ -220,8 +220,7 @@ def checkpointed_cells(r: dict) -> list[str]:
     """The LFX ``--checkpoint-blocks`` columns of a models row (empty cells where it was not run)."""
     if "ckpt_train_ratio" not in r:
         return ["", ""]
-    mem = r["memory"]["train"]
-    return [f"{r['ckpt_train_ratio']:.3f}", f"{mem['lfx-ckpt'] / mem['cmnext']:.3f}" if mem["cmnext"] >= 2**20 else "n/a"]
+    return [f"{r['ckpt_train_ratio']:.3f}", memory_ratio(r["memory"]["train"], "lfx-ckpt")]
 
 
 def estimate_step(name, variant, batch, cfg, device) -> int:
@@ -266,9 +265,9 @@ def ops_unit(variant, cfg, device) -> dict:
     return row
 
 
-def memory_ratio(peaks: dict) -> str:
-    """LFX/CMNeXt peak memory; n/a under 1 MiB (the CPU's resident set moves by pages and reuses freed memory)."""
-    return f"{peaks['lfx'] / peaks['cmnext']:.3f}" if peaks["cmnext"] >= 2**20 else "n/a"
+def memory_ratio(peaks: dict, name: str = "lfx") -> str:
+    """``name``/CMNeXt peak memory; n/a under 1 MiB (the CPU's resident set moves by pages and reuses freed memory)."""
+    return f"{peaks[name] / peaks['cmnext']:.3f}" if peaks["cmnext"] >= 2**20 else "n/a"
 
 
 def ms(t: dict) -> str:

@@ -199,9 +199,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     if args.dry_run:
-        num_classes = 1 + SEG_SCENES[args.scene].num_types if args.synthetic else len(URBANLF_CLASSES)
-        task = SegTask(num_classes)
-        return {"dry_run": dry_run(args, "seg", len(view_set(args.views)), num_classes, task.loss, "label", torch.int64,
+        num_classes = len(class_names(args))
+        return {"dry_run": dry_run(args, "seg", len(view_set(args.views)), num_classes, SegTask(num_classes).loss,
+                                   "label", torch.int64,
                                    view_sets={name: len(view_set(name)) for name in VIEW_SETS})}
     runtime = engine.setup_runtime(args.device, args.amp)
     train_set, val_set, num_classes = build_datasets(args, runtime)

@@ -71,11 +71,10 @@ class _Estimates:
         from .optim import build_optimizer
 
         args, model = self.args, self.model(num_views)
-        blocks = [m for m in model.modules() if isinstance(m, FoPASM)]
         checkpoint = bool(args.checkpoint_blocks) if checkpoint is None else checkpoint
         key = (num_views, batch, checkpoint)
         if key not in self._cache:
-            for block in blocks:
+            for block in (m for m in model.modules() if isinstance(m, FoPASM)):
                 block.checkpoint = checkpoint
             self._cache[key] = estimate_training_memory(
                 model, (batch, num_views, 3, *args.size), self.loss, target_dtype=self.target_dtype,
