@@ -118,6 +118,30 @@ def test_inplace_writes_the_same_views_into_the_inputs(infer_calls, layout, opti
     assert not torch.equal(aux_in, aux)  # gamma 0.3: the views changed
 
 
+@pytest.mark.parametrize("need_loss", [True, False])
+@pytest.mark.parametrize("inplace", [True, False])
+def test_views_at_a_storage_offset(infer_calls, need_loss, inplace):
+    """Dense channels-last views that start inside their storage (a batch slice ``views[1:]``): the equations'
+    outputs, written in place into that memory, not the storage's first sample's (which they once were)."""
+    block = randomize(FoPASM(6, dtype=torch.float64, gamma_init=0.3), 9).eval()
+    whole = nhwc(randn(10, 3, 3, 6, 4, 5))
+    aux, center = whole[1:], randn(11, 2, 6, 4, 5)
+    assert aux.storage_offset() > 0
+    whole_in = whole.clone()
+    want = naive_block(block, center, aux.clone())
+    with torch.no_grad(), fopasm.impl("flat"):
+        got = block(center.clone(), aux, need_loss=need_loss, inplace=inplace)
+    assert len(infer_calls) == 1
+    torch.testing.assert_close(got.aux, want[1])
+    torch.testing.assert_close(got.center, want[0])
+    assert torch.equal(whole[0], whole_in[0])  # the sample before the slice is left alone
+    assert (got.aux.data_ptr() == aux.data_ptr()) == inplace
+    if inplace:
+        torch.testing.assert_close(aux, want[1])
+    else:
+        assert torch.equal(aux, whole_in[1:])
+
+
 @pytest.mark.parametrize("mode", ["grad", "blocked", "nchw-views", "inference-tensors"])
 def test_inplace_leaves_the_inputs_alone_outside_the_inference_form(infer_calls, mode):
     """With autograd, on the blocked path, with NCHW views, or for tensors made in ``torch.inference_mode``

@@ -253,26 +253,27 @@ def _cat_views(x1: Tensor, x: Tensor) -> Tensor:
     return torch.cat([x1.transpose(-1, -2), x.transpose(-1, -2)]).transpose(-1, -2)
 
 
-def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
-               standard: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True, standard: bool = False,
+               compiling: bool | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
     """``(center_hat, aux_hat, reg_loss)`` of a :class:`~fopasm.FoPASM` with its marker on, on whole tensors.
 
     ``reg_loss`` is None when the block has no regularization or ``need_loss`` is False (then it is not
     computed). ``standard``: every device's steps on the CPU too (``fopasm.impl("autograd")``): no fused
-    Functions, so the gradients differentiate again.
+    Functions, so the gradients differentiate again. ``compiling``: whether ``torch.compile`` traces, if the
+    caller knows (None: asked here).
     """
     # submodules and parameters from the modules' dicts (nn.Module.__getattr__ costs ~2 us a read here)
     mk, sub = block._modules["marker"], block._modules["subspace"]
     b, a, c, hh, ww = aux.shape
     n = hh * ww
-    cpu_ops = CPU_STEPS and not standard and aux.device.type == "cpu"  # the CPU's GEMM forms and dropout mask
-    cpu = cpu_ops and not tracing()  # and its eager steps (fused Functions, in-place floors)
+    cpu_ops = CPU_STEPS and not standard and aux.is_cpu  # the CPU's GEMM forms and dropout mask
+    cpu = cpu_ops and not (tracing() if compiling is None else compiling)  # and its eager steps (fused Functions, in-place floors)
     p = sub._modules["drop"].p if sub.training else 0.0
     reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
     if cpu and aux.numel() and channels_last(aux) and token_block_applies(mk, sub):
         mods, sub_mods = mk._modules, sub._modules
-        (w_down, b_down), (w_q, b_q), (w_up, b_up) = (conv_params(mods[k]) for k in ("down", "proj", "up"))
+        (w_down, b_down), (w_q, b_q), (w_up, b_up) = conv_params(mods["down"]), conv_params(mods["proj"]), conv_params(mods["up"])
         (w_sd, b_sd), (w_su, b_su) = conv_params(sub_mods["down"]), conv_params(sub_mods["up"])
         if _plain(aux, center, w_down, w_up, w_sd, w_su):
             # the CPU's training step on token views with the default marker: the whole block as one Function

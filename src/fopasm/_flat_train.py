@@ -55,9 +55,12 @@ class TokenBlock(torch.autograd.Function):
         b, a, c, hh, ww = shape
         n = hh * ww
         rows = b * a * n
-        x = aux.as_strided((rows, c), (c, 1))  # the views' tokens
+        x4 = aux.as_strided((b, a, n, c), (a * n * c, n * c, c, 1))  # the views' tokens
+        x = x4.view(rows, c)
         x1 = center.permute(0, 2, 3, 1).reshape(b * n, c)  # the centers' tokens (a copy if NCHW)
-        q, e, total, _ = lse_offset(x1, x, (b, a, n, c), tau)  # (Phi - mean_c X) / (tau ln 2); E, sum_c E
+        # (Phi - mean_c X) / (tau ln 2); E, sum_c E: (b, a, n, 1), (b, a, n, c), (b, a, n, 1)
+        q, e, total, _ = lse_offset(x1.view(b, 1, n, c), x4, tau)
+        q = q.view(rows)
         w_z, w_x = w_down.flatten(1).split([w_down.shape[1] - c, c], dim=1)
         wq = w_q.flatten(1)  # (embed, 1)
         w_phi = torch.mv(w_z, wq[:, 0])  # (hidden,)
@@ -106,11 +109,12 @@ class TokenBlock(torch.autograd.Function):
         grad_w_phi = torch.addmv(grad_w_x.sum(1), d_ht, q, beta=1.0 / c, alpha=tau * _LN2)
         grad_bias = d_ht.sum(1) if has_bias else None
         d_phi = torch.mv(d_ht.t(), w_phi)  # dL/dPhi, (rows,)
-        d = torch.mul(e, torch.div(d_phi, total).unsqueeze(1))  # dL/dPhi softmax_c S: the log-sum-exp's part
+        # dL/dPhi softmax_c S: the log-sum-exp's part, (b, a, n, c)
+        d = torch.mul(e, torch.div(d_phi.view(b, a, n, 1), total))
         # X_c enters every view's S with -1/tau (and its channel mean with -1)
-        grad_x1 = grad_x1.sub_(d.view(b, a, n, c).sum(1).view(b * n, c))
+        grad_x1 = grad_x1.sub_(d.sum(1).view(b * n, c))
         grad_x1.sub_(d_phi.view(b, a, n).sum(1).view(b * n, 1), alpha=1.0 / c)
-        grad_x = d
+        grad_x = d.view(rows, c)
         if g_aux_out is not None:
             grad_x.add_(g_aux_out)
         grad_x.addmm_(d_ht.t(), w_xp)  # + dL/dh (W_x + w_phi 1^T / c): the views' gradient, written once

@@ -87,24 +87,26 @@ def impl(name: str) -> Iterator[None]:
         _forced.reset(token)
 
 
-def standard_ops() -> bool:
+def standard_ops(choice: str | None = None) -> bool:
     """Whether the blocks are to run standard operators only: under ``autograd``, and inside a ``torch.func``
     transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail.
 
     False while ``torch.compile`` or ``torch.export`` traces: the flat path takes standard operators there
     anyway, and reading the choice would only add a guard on it (a recompile per forced path).
     """
-    return not tracing() and (get_impl() == "autograd" or _functorch_active())
+    return not tracing() and ((get_impl() if choice is None else choice) == "autograd" or _functorch_active())
+
+
+_PEEK_INTERPRETER = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)
 
 
 def _functorch_active() -> bool:
     """Whether a ``torch.func`` transform is running (its interpreter stack is not empty; ~0.1 us)."""
-    peek = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)
-    return peek is not None and peek() is not None
+    return _PEEK_INTERPRETER is not None and _PEEK_INTERPRETER() is not None
 
 
 def use_blocked(device_type: str, elements: int, compiling: bool, training: bool = False,
-                inference: bool = False) -> bool:
+                inference: bool = False, choice: str | None = None) -> bool:
     """Whether a block on an aux tensor of ``elements`` elements on ``device_type`` runs pixel-blocked.
 
     ``training``: whether the block is in training mode. The choice follows the module's mode, not
@@ -114,7 +116,7 @@ def use_blocked(device_type: str, elements: int, compiling: bool, training: bool
     """
     if compiling:
         return False
-    choice = get_impl()
+    choice = get_impl() if choice is None else choice
     if choice == "auto":
         if inference:
             return device_type == "cpu" and elements > BLOCKED_MIN_ELEMENTS_INFER

@@ -103,7 +103,7 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
     residual low-pass, float32 or float64 (the block's own dtype) without autocast, and no
     ``torch.compile`` tracing (``compiling``: the compiler fuses the flat path itself).
     """
-    if torch.is_grad_enabled() or compiling or aux.device.type != "cpu":
+    if torch.is_grad_enabled() or compiling or not aux.is_cpu:
         return False
     mk, sub = block._modules.get("marker"), block._modules["subspace"]
     return (
@@ -117,41 +117,56 @@ def wants_infer(block, center: Tensor, aux: Tensor, compiling: bool) -> bool:
     )
 
 
-def scaled_diff(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int], scale: float) -> tuple[Tensor, Tensor]:
+def token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(x1, x, xt)``: views of the centers' and the views' pixel tokens, made by one ``as_strided`` each.
+
+    ``x1``: the centers' ``(b, 1, n, c)`` tokens in their layout (any strides; a copy only when the maps'
+    rows and columns do not merge into one pixel dimension); ``x``: the views' ``(b, a, n, c)`` tokens,
+    row-major, and ``xt`` the same as ``(c, b*a*n)``. ``aux`` is dense with each pixel's channels
+    contiguous (:func:`channels_last`) or has no views. An operator, even a view, costs a few microseconds
+    of dispatch, and more inside a model, where its code has left the caches: one view per use.
+    """
+    b, a, c, hh, ww = aux.shape
+    n = hh * ww
+    x = aux.as_strided((b, a, n, c), (a * n * c, n * c, c, 1))
+    xt = aux.as_strided((c, b * a * n), (1, c))
+    s0, s1, s2, s3 = center.stride()
+    if hh == 1 or ww == 1 or s2 == ww * s3:  # the pixels merge: their stride is the column's (the row's if one column)
+        x1 = center.as_strided((b, 1, n, c), (s0, 0, s3 if ww > 1 else s2, s1))
+    else:
+        x1 = center.permute(0, 2, 3, 1).reshape(b, 1, n, c)
+    return x1, x, xt
+
+
+def scaled_diff(x1: Tensor, x: Tensor, scale: float) -> tuple[Tensor, Tensor]:
     """``((X - X_c) * scale, -scale X_1)``, both row-major tokens, in one pass over the views and one over the centers.
 
-    ``x1``: the centers' ``(b, h, w, c)`` channels-last view of any strides (of NCHW maps too) or their
-    ``(b*n, c)`` tokens; ``x``: ``(b*a*n, c)`` tokens; ``shape``: ``(b, a, n, c)``. The pass that reads ``x1``
-    in its layout writes the scaled centers' tokens ``(b*n, c)``, which what else needs them may read.
+    ``x1``: the centers' ``(b, 1, n, c)`` tokens of any strides; ``x``: the views' ``(b, a, n, c)`` tokens,
+    row-major (:func:`token_views`). The pass that reads ``x1`` in its layout writes the scaled centers'
+    tokens ``(b, 1, n, c)`` row-major, which what else needs them may read.
     """
-    b, a, n, c = shape
-    xs = x.new_empty(b * n, c)
-    torch.mul(x1.reshape(b, n, c), -scale, out=xs.view(b, n, c))
-    s = x.new_empty(b * a * n, c)
-    torch.add(xs.view(b, 1, n, c), x.view(b, a, n, c), alpha=scale, out=s.view(b, a, n, c))
-    return s, xs
+    xs = x.new_empty(x1.shape)
+    torch.mul(x1, -scale, out=xs)
+    return torch.add(xs, x, alpha=scale), xs  # row-major as both inputs
 
 
-def lse_offset(x1: Tensor, x: Tensor, shape: tuple[int, int, int, int],
-               tau: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def lse_offset(x1: Tensor, x: Tensor, tau: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(q, E, sum_c E, X_1')`` of the default marker (``merge="add"``) from the centers' and the views' tokens.
 
-    ``x1``: the centers' ``(b, h, w, c)`` channels-last view of any strides (of NCHW maps too) or their
-    ``(b*n, c)`` tokens; ``x``: ``(b*a*n, c)`` tokens; ``shape``: ``(b, a, n, c)``. With ``S = (X - X_c) / tau``:
+    ``x1``: the centers' ``(b, 1, n, c)`` tokens of any strides; ``x``: the views' ``(b, a, n, c)`` tokens,
+    row-major (:func:`token_views`). With ``S = (X - X_c) / tau``:
 
-    - ``q = (Phi - mean_c X) / (tau ln 2) = log2 sum_c 2^(log2(e) S) - log2(e) mean_c X_c / tau``, ``(rows,)``
+    - ``q = (Phi - mean_c X) / (tau ln 2) = log2 sum_c 2^(log2(e) S) - log2(e) mean_c X_c / tau``, ``(b, a, n, 1)``
       (``Phi - mean_c X = tau logsumexp_c S - mean_c X_c``; the caller scales by ``tau ln 2`` in its GEMM);
-    - ``E = exp(S - max_c S)`` ``(rows, c)``, computed as a power of 2 and floored at ``2^-64``, and its row
-      sums ``(rows,)``: the softmax over the channels is ``E / sum_c E``;
-    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b*n, c)`` row-major, scaled (:func:`scaled_diff`).
+    - ``E = exp(S - max_c S)`` ``(b, a, n, c)``, computed as a power of 2 and floored at ``2^-64``, and its row
+      sums ``(b, a, n, 1)``: the softmax over the channels is ``E / sum_c E``;
+    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b, 1, n, c)`` row-major, scaled (:func:`scaled_diff`).
     """
-    b, a, n, c = shape
-    s, xs = scaled_diff(x1, x, shape, _LOG2E / tau)  # log2(e) S
+    s, xs = scaled_diff(x1, x, _LOG2E / tau)  # log2(e) S
     m = s.amax(-1, keepdim=True)
-    e = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_()
-    total = e.sum(-1)
-    q = torch.log2(total).add_(m.view(-1)).view(b, a, n).add_(xs.sum(-1).view(b, 1, n), alpha=1.0 / c)
-    return q.view(-1), e, total, xs
+    total = s.sub_(m).clamp_min_(_EXP2_FLOOR).exp2_().sum(-1, keepdim=True)
+    q = torch.log2(total).add_(m).add_(xs.mean(-1, keepdim=True))
+    return q, s, total, xs
 
 
 def _addmm(bias: Tensor | None, w: Tensor, x: Tensor, alpha: float = 1.0) -> Tensor:
@@ -184,19 +199,19 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     rows1, rows = b * n, b * a * n
-    x = aux.as_strided((rows, c), (c, 1)) if a else aux.new_empty(0, c)  # (rows, c), a view (channels-last)
-    x1 = center.permute(0, 2, 3, 1)  # (b, h, w, c), a view in the centers' layout
+    x1, x, xt = token_views(center, aux)  # (b, 1, n, c) in the centers' layout; (b, a, n, c) and (c, rows) row-major
     tau = mk.tau
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])
-    w_z, w_x = w_down.split([w_down.shape[1] - c, c], dim=1)
-    w_phi, bias = w_z @ w_q, _affine(w_z, b_q, b_down)
+    embed = w_down.shape[1] - c
+    w_z, w_x = w_down[:, :embed], w_down[:, embed:]
+    w_phi, bias = torch.mm(w_z, w_q), _affine(w_z, b_q, b_down)
     if mk.lse_pool and mk.mean_pool and mk.merge == "add":  # Phi = mean_c X + q tau ln 2: the mean rides in W_x
-        q, _, _, x1 = lse_offset(x1, x, (b, a, n, c), tau)  # x1: the centers' tokens times -log2(e) / tau
+        q, _, _, x1 = lse_offset(x1, x, tau)  # x1: the centers' tokens times -log2(e) / tau, row-major
         phi, alpha, x1_scale = q.view(1, rows), tau * _LN2, -tau * _LN2
         w_x = torch.add(w_x, w_phi, alpha=1.0 / c)
     else:  # S = (X - X_c) / tau in one pass, then the pools from it
-        s, x1 = scaled_diff(x1, x, (b, a, n, c), 1.0 / tau)  # x1: the centers' tokens times -1 / tau
+        s, x1 = scaled_diff(x1, x, 1.0 / tau)  # x1: the centers' tokens times -1 / tau, row-major
         x1_scale = -tau
         mean = s.mean(-1, keepdim=True)
         if not mk.lse_pool:
@@ -206,37 +221,42 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
             phi = torch.cat([mean, lse], -1) if mk.mean_pool else lse
         phi, alpha = phi.view(rows, phi.shape[-1]).t(), tau  # (Phi / tau)^T, (1 or 2, rows)
     if bias is not None and phi.shape[0] == 1:  # bias + w_phi Phi^T in one pass, then the GEMM onto it
-        ht = torch.addcmul(bias.unsqueeze(1), w_phi, phi, value=alpha).addmm_(w_x, x.t())
+        ht = torch.addcmul(bias.unsqueeze(1), w_phi, phi, value=alpha).addmm_(w_x, xt)
     else:
-        ht = _addmm(bias, w_x, x.t()).addmm_(w_phi, phi, alpha=alpha)
+        ht = _addmm(bias, w_x, xt).addmm_(w_phi, phi, alpha=alpha)
     act = mk_mods["act"]
     gt = F.gelu(ht, approximate=act.approximate) if type(act) is nn.GELU else act(ht)  # g^T, (hidden, rows)
     (w_sd, b_sd), (w_su, b_su) = _wb(sub_mods["down"]), _wb(sub_mods["up"])
     # the auxiliary views: X^ = X + gamma (W_up^S (M g + beta) + b_up^S), M = W_down^S W_up, beta = W_down^S b_up + b_down^S
-    mat, beta = w_sd @ w_up, _affine(w_sd, b_up, b_sd)  # (k, hidden), (k,)
+    mat, beta = torch.mm(w_sd, w_up), _affine(w_sd, b_up, b_sd)  # (k, hidden), (k,)
     gamma = float(sub._parameters["gamma"])
-    # the constant gamma (W_up^S beta + b_up^S) is added to X as the GEMM's accumulator is made
+    # the constant gamma (W_up^S beta + b_up^S) is added to X as the GEMM's accumulator is made: into aux's
+    # memory (its tokens' transposed view xt takes the GEMM), or a fresh row-major (b, a, n, c)
     const = _affine(w_su, beta, b_su)
     if inplace:
-        aux_hat = x if const is None else x.add_(const, alpha=gamma)
+        if const is not None:
+            x.add_(const, alpha=gamma)
+        out_t = xt
     else:
         aux_hat = x.clone() if const is None else torch.add(x, const, alpha=gamma)
+        out_t = aux_hat.as_strided((c, rows), (1, c))
     w_fold = None
     if w_sd.shape[0] < w_up.shape[1]:  # rank k below the hidden width: through z^T = M g^T, (k, rows)
-        aux_hat.addmm_(torch.mm(mat, gt).t(), w_su.t(), alpha=gamma)
+        out_t.addmm_(w_su, torch.mm(mat, gt), alpha=gamma)
     else:  # W_up^S M g directly: one GEMM fewer, no more multiply-accumulates
-        w_fold = w_su @ mat  # (c, hidden)
-        aux_hat.addmm_(gt.t(), w_fold.t(), alpha=gamma)
-    aux_hat = aux_hat.as_strided(aux.shape, aux.stride(), 0)  # (b, a, c, h, w) maps, channels-last like aux
+        w_fold = torch.mm(w_su, mat)  # (c, hidden)
+        out_t.addmm_(w_fold, gt, alpha=gamma)
+    # (b, a, c, h, w) maps, channels-last like aux
+    aux_hat = aux if inplace else aux_hat.as_strided(aux.shape, (a * n * c, n * c, 1, ww * c, c))
     # the centers: r*_1 = X_1, r^S_1 = W_up^S (W_down^S X_1 + b_down^S) + b_up^S, formed (a quarter of the
     # views), in the centers' layout: channel-major for NCHW maps (each sample's pixels contiguous), else tokens
-    z1t = _addmm(b_sd, w_sd, x1.t(), alpha=x1_scale)  # (k, rows1)
+    z1t = _addmm(b_sd, w_sd, x1.as_strided((c, rows1), (1, c)), alpha=x1_scale)  # (k, rows1)
     if center.is_contiguous():
         r1 = _addmm(b_su, w_su, z1t)  # (c, rows1)
-        r1_maps = r1.view(c, b, hh, ww).transpose(0, 1)
+        r1_maps = r1.as_strided((b, c, hh, ww), (n, rows1, ww, 1))
     else:
         r1 = torch.mm(z1t.t(), w_su.t()) if b_su is None else torch.addmm(b_su, z1t.t(), w_su.t())  # (rows1, c)
-        r1_maps = r1.view(b, hh, ww, c).permute(0, 3, 1, 2)
+        r1_maps = r1.as_strided((b, c, hh, ww), (n * c, 1, ww * c, c))
     reg = block._modules.get("reg")
     if inplace and (reg is None or not need_loss) and (center.is_contiguous() or channels_last(center)):
         return center.add_(r1_maps, alpha=gamma), aux_hat, None  # a dense center: no element written twice

@@ -137,10 +137,19 @@ def _shift_scale_(d: Tensor, m: Tensor, tau: float) -> Tensor:
     return d.sub_(m).mul_(1.0 / tau)
 
 
+def _never() -> bool:
+    return False
+
+
+# Bound once: every block call asks, and a lookup through ``torch.compiler`` costs microseconds once its code and
+# objects have left the caches inside a model. Dynamo recognizes the functions themselves, not their names.
+_IS_COMPILING = getattr(getattr(torch, "compiler", None), "is_compiling", _never)
+_IS_EXPORTING = getattr(getattr(torch, "compiler", None), "is_exporting", _never)
+
+
 def tracing() -> bool:
     """Whether ``torch.compile`` or ``torch.export`` is tracing (both checks exist from torch 2.3 / 2.4 on)."""
-    compiler = getattr(torch, "compiler", None)
-    return any(getattr(compiler, name, lambda: False)() for name in ("is_compiling", "is_exporting"))
+    return _IS_COMPILING() or _IS_EXPORTING()
 
 
 def _pixel_blocks(n: int, rows: int) -> list[slice]:

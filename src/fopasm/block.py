@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from . import _flat
 from ._flat import flat_block
-from ._impl import get_impl, impl, standard_ops, use_blocked
+from ._impl import _functorch_active, get_impl, impl, use_blocked
 from ._infer import infer_block, wants_infer
 from ._ops import tracing
 from ._update import InputFromOutput
@@ -163,20 +163,28 @@ class FoPASM(nn.Module):
             return self._forward(center, aux, need_loss)
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
+        # Every block call decides its path. Inside a model that decision's Python runs with its code and objects
+        # out of the caches (~100 us a call measured so), so it reads the choice once and the submodules from
+        # _modules (not through nn.Module.__getattr__); compiled, it reads no choice (a guard on it).
         compiling = tracing()
-        standard = standard_ops()  # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions
+        choice = None if compiling else get_impl()
+        # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions
+        standard = not compiling and (choice == "autograd" or _functorch_active())
         infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
-        blocked = self.marker is not None and self.subspace.lowpass <= 1 and \
-            use_blocked(aux.device.type, aux.numel(), compiling or standard, self.training, inference=infer)
+        modules = self._modules
+        fused = modules.get("marker") is not None and modules["subspace"].lowpass <= 1  # (no marker: an attribute None)
+        blocked = fused and use_blocked("cpu" if aux.is_cpu else aux.device.type, aux.numel(), compiling or standard,
+                                        self.training, inference=infer, choice=choice)
         if infer and not blocked:
             # no autograd: residuals factored, outputs into the inputs' memory if allowed
             new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss, inplace=inplace)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
-        if self.marker is not None and self.subspace.lowpass <= 1 and not blocked:
+        if fused and not blocked:
             # whole tensors, few operators
-            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss, standard=standard)
+            new_center, new_aux, loss = flat_block(self, center, aux, need_loss=need_loss, standard=standard,
+                                                   compiling=compiling)
             return FoPASMOutput(new_center, new_aux, self._loss(center, loss, need_loss))
-        if self.marker is not None and self.subspace.lowpass <= 1:
+        if fused:
             # The residuals stay factored (r_s = W_up g_s): see ManifoldSubspace.forward_factored.
             # In eager training the marker keeps no copy of aux: its backward rebuilds it from new_aux,
             # which whatever follows the block keeps (not inside checkpointing, which recomputes anyway).
