@@ -267,13 +267,15 @@ def flat_block(block, center: Tensor, aux: Tensor, need_loss: bool = True, stand
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     cpu_ops = CPU_STEPS and not standard and aux.is_cpu  # the CPU's GEMM forms and dropout mask
-    cpu = cpu_ops and not (tracing() if compiling is None else compiling)  # and its eager steps (fused Functions, in-place floors)
+    # and its eager steps (fused Functions, in-place floors)
+    cpu = cpu_ops and not (tracing() if compiling is None else compiling)
     p = sub._modules["drop"].p if sub.training else 0.0
     reg = block._modules.get("reg") if need_loss else None
     scale = None if reg is None else reg.weight / ((a + 1) * center.numel())  # lambda / (S*C*H*W)
     if cpu and aux.numel() and channels_last(aux) and token_block_applies(mk, sub):
         mods, sub_mods = mk._modules, sub._modules
-        (w_down, b_down), (w_q, b_q), (w_up, b_up) = conv_params(mods["down"]), conv_params(mods["proj"]), conv_params(mods["up"])
+        (w_down, b_down), (w_q, b_q) = conv_params(mods["down"]), conv_params(mods["proj"])
+        w_up, b_up = conv_params(mods["up"])
         (w_sd, b_sd), (w_su, b_su) = conv_params(sub_mods["down"]), conv_params(sub_mods["up"])
         if _plain(aux, center, w_down, w_up, w_sd, w_su):
             # the CPU's training step on token views with the default marker: the whole block as one Function

@@ -87,14 +87,14 @@ def impl(name: str) -> Iterator[None]:
         _forced.reset(token)
 
 
-def standard_ops(choice: str | None = None) -> bool:
+def standard_ops() -> bool:
     """Whether the blocks are to run standard operators only: under ``autograd``, and inside a ``torch.func``
     transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail.
 
     False while ``torch.compile`` or ``torch.export`` traces: the flat path takes standard operators there
     anyway, and reading the choice would only add a guard on it (a recompile per forced path).
     """
-    return not tracing() and ((get_impl() if choice is None else choice) == "autograd" or _functorch_active())
+    return not tracing() and (get_impl() == "autograd" or _functorch_active())
 
 
 _PEEK_INTERPRETER = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)

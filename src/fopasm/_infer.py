@@ -131,7 +131,7 @@ def token_views(center: Tensor, aux: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     x = aux.as_strided((b, a, n, c), (a * n * c, n * c, c, 1))
     xt = aux.as_strided((c, b * a * n), (1, c))
     s0, s1, s2, s3 = center.stride()
-    if hh == 1 or ww == 1 or s2 == ww * s3:  # the pixels merge: their stride is the column's (the row's if one column)
+    if hh == 1 or ww == 1 or s2 == ww * s3:  # the pixels merge: the column's stride (the row's if one column)
         x1 = center.as_strided((b, 1, n, c), (s0, 0, s3 if ww > 1 else s2, s1))
     else:
         x1 = center.permute(0, 2, 3, 1).reshape(b, 1, n, c)
@@ -156,11 +156,13 @@ def lse_offset(x1: Tensor, x: Tensor, tau: float) -> tuple[Tensor, Tensor, Tenso
     ``x1``: the centers' ``(b, 1, n, c)`` tokens of any strides; ``x``: the views' ``(b, a, n, c)`` tokens,
     row-major (:func:`token_views`). With ``S = (X - X_c) / tau``:
 
-    - ``q = (Phi - mean_c X) / (tau ln 2) = log2 sum_c 2^(log2(e) S) - log2(e) mean_c X_c / tau``, ``(b, a, n, 1)``
+    - ``q = (Phi - mean_c X) / (tau ln 2) = log2 sum_c 2^(log2(e) S) - log2(e) mean_c X_c / tau``,
+      ``(b, a, n, 1)``
       (``Phi - mean_c X = tau logsumexp_c S - mean_c X_c``; the caller scales by ``tau ln 2`` in its GEMM);
-    - ``E = exp(S - max_c S)`` ``(b, a, n, c)``, computed as a power of 2 and floored at ``2^-64``, and its row
-      sums ``(b, a, n, 1)``: the softmax over the channels is ``E / sum_c E``;
-    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b, 1, n, c)`` row-major, scaled (:func:`scaled_diff`).
+    - ``E = exp(S - max_c S)`` ``(b, a, n, c)``, computed as a power of 2 and floored at ``2^-64``, and its
+      row sums ``(b, a, n, 1)``: the softmax over the channels is ``E / sum_c E``;
+    - ``X_1' = -log2(e) X_1 / tau``, the centers' tokens ``(b, 1, n, c)`` row-major, scaled
+      (:func:`scaled_diff`).
     """
     s, xs = scaled_diff(x1, x, _LOG2E / tau)  # log2(e) S
     m = s.amax(-1, keepdim=True)
@@ -199,7 +201,8 @@ def infer_block(block, center: Tensor, aux: Tensor, need_loss: bool = True,
     b, a, c, hh, ww = aux.shape
     n = hh * ww
     rows1, rows = b * n, b * a * n
-    x1, x, xt = token_views(center, aux)  # (b, 1, n, c) in the centers' layout; (b, a, n, c) and (c, rows) row-major
+    # (b, 1, n, c) in the centers' layout; (b, a, n, c) and (c, rows) row-major
+    x1, x, xt = token_views(center, aux)
     tau = mk.tau
     # h^T = W_x X^T + tau (W_z W_q) (Phi / tau)^T + W_z b_q + b_down: (hidden, rows)
     (w_down, b_down), (w_q, b_q), (w_up, b_up) = _wb(mk_mods["down"]), _wb(mk_mods["proj"]), _wb(mk_mods["up"])

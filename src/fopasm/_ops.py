@@ -141,8 +141,8 @@ def _never() -> bool:
     return False
 
 
-# Bound once: every block call asks, and a lookup through ``torch.compiler`` costs microseconds once its code and
-# objects have left the caches inside a model. Dynamo recognizes the functions themselves, not their names.
+# Bound once: every block call asks, and a lookup through ``torch.compiler`` costs microseconds once its
+# code and objects have left the caches inside a model. Dynamo recognizes the functions, not their names.
 _IS_COMPILING = getattr(getattr(torch, "compiler", None), "is_compiling", _never)
 _IS_EXPORTING = getattr(getattr(torch, "compiler", None), "is_exporting", _never)
 

@@ -163,18 +163,20 @@ class FoPASM(nn.Module):
             return self._forward(center, aux, need_loss)
 
     def _forward(self, center: Tensor, aux: Tensor, need_loss: bool = True, inplace: bool = False) -> FoPASMOutput:
-        # Every block call decides its path. Inside a model that decision's Python runs with its code and objects
-        # out of the caches (~100 us a call measured so), so it reads the choice once and the submodules from
-        # _modules (not through nn.Module.__getattr__); compiled, it reads no choice (a guard on it).
+        # Every block call decides its path. Inside a model that decision's Python runs with its code and
+        # objects out of the caches (~100 us a call measured so), so it reads the choice once and the
+        # submodules from _modules (not through nn.Module.__getattr__); compiled, no choice (a guard on it).
         compiling = tracing()
         choice = None if compiling else get_impl()
         # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions
         standard = not compiling and (choice == "autograd" or _functorch_active())
         infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
         modules = self._modules
-        fused = modules.get("marker") is not None and modules["subspace"].lowpass <= 1  # (no marker: an attribute None)
-        blocked = fused and use_blocked("cpu" if aux.is_cpu else aux.device.type, aux.numel(), compiling or standard,
-                                        self.training, inference=infer, choice=choice)
+        # the marker on (without one, `marker` is an attribute None) and no residual low-pass
+        fused = modules.get("marker") is not None and modules["subspace"].lowpass <= 1
+        device = "cpu" if aux.is_cpu else aux.device.type
+        blocked = fused and use_blocked(device, aux.numel(), compiling or standard, self.training,
+                                        inference=infer, choice=choice)
         if infer and not blocked:
             # no autograd: residuals factored, outputs into the inputs' memory if allowed
             new_center, new_aux, loss = infer_block(self, center, aux, need_loss=need_loss, inplace=inplace)
