@@ -87,14 +87,17 @@ def impl(name: str) -> Iterator[None]:
         _forced.reset(token)
 
 
-def standard_ops() -> bool:
+def standard_ops(choice: str | None = None) -> bool:
     """Whether the blocks are to run standard operators only: under ``autograd``, and inside a ``torch.func``
     transform (``grad``, ``vmap``, ``jvp``, ...), which custom Functions without ``setup_context`` fail.
 
     False while ``torch.compile`` or ``torch.export`` traces: the flat path takes standard operators there
-    anyway, and reading the choice would only add a guard on it (a recompile per forced path).
+    anyway, and reading the choice would only add a guard on it (a recompile per forced path). ``choice``:
+    :func:`get_impl`'s value if the caller has read it (None: read here).
     """
-    return not tracing() and (get_impl() == "autograd" or _functorch_active())
+    if tracing():
+        return False
+    return (get_impl() if choice is None else choice) == "autograd" or _functorch_active()
 
 
 _PEEK_INTERPRETER = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from . import _flat
 from ._flat import flat_block
-from ._impl import _functorch_active, get_impl, impl, use_blocked
+from ._impl import get_impl, impl, standard_ops, use_blocked
 from ._infer import infer_block, wants_infer
 from ._ops import tracing
 from ._update import InputFromOutput
@@ -169,7 +169,7 @@ class FoPASM(nn.Module):
         compiling = tracing()
         choice = None if compiling else get_impl()
         # fopasm.impl("autograd") or torch.func: none of the CPU's fused Functions
-        standard = not compiling and (choice == "autograd" or _functorch_active())
+        standard = standard_ops(choice)
         infer = _flat.CPU_STEPS and not standard and wants_infer(self, center, aux, compiling)
         modules = self._modules
         # the marker on (without one, `marker` is an attribute None) and no residual low-pass
